@@ -1,0 +1,1865 @@
+"""The test suite: every part of the project checked against independent oracles.
+
+Oracles: the official trifinger_simulation functions and platform, the paper's equations
+written out here, hand-computed cases. Run: python -m pytest -q test_all.py
+"""
+
+import copy
+import csv
+import io
+import json
+import math
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+import warnings
+from contextlib import redirect_stdout
+from pathlib import Path
+from types import SimpleNamespace
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pybullet
+import pytest
+import torch
+import torch.multiprocessing as mp
+from gymnasium.utils.env_checker import check_env
+from scipy.spatial.transform import Rotation
+
+import ddpg
+import env
+import evaluate
+import her
+import kt
+import train
+
+# ================================================================================================
+# env.py: the cube tasks on the official simulator (issue 2)
+# ================================================================================================
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # trifinger_simulation imports the deprecated gym
+    from trifinger_simulation import TriFingerPlatform
+    from trifinger_simulation.tasks import move_cube
+    from trifinger_simulation.tasks import move_cube_on_trajectory as mct
+
+
+# ------------------------------------------------------------------------------------------------
+# helpers
+# ------------------------------------------------------------------------------------------------
+
+
+def _env_ref_run(cube_pose, actions, trajectory=None, task="position", step_size=50, camera_fps=10):
+    """The official TriFingerPlatform(camera_delay_steps=0) driven like the reference env: one
+    zero-torque step, then each action appended step_size times. Per agent step it returns the
+    robot observation (q, dq, torque), the camera pose, the true cube pose, and (if a trajectory
+    is given) the per-agent-step sums of the official per-1 kHz-step costs."""
+    pl = TriFingerPlatform(initial_object_pose=move_cube.Pose(*cube_pose), camera_delay_steps=0)
+    pl.camera_rate_fps = camera_fps
+    t = pl.append_desired_action(pl.Action(torque=np.zeros(9, dtype=np.float32)))
+    rows, scores = [], []
+
+    def record(t):
+        ro = pl.get_robot_observation(t)
+        cam = pl.get_camera_observation(t).filtered_object_pose
+        true_pos, true_orn = pl.cube.get_state()
+        rows.append(np.concatenate([ro.position, ro.velocity, ro.torque, cam.position, cam.orientation,
+                                    true_pos, true_orn]))
+
+    record(t)
+    for a in actions:
+        sc = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
+        for _ in range(step_size):
+            t = pl.append_desired_action(pl.Action(torque=a))
+            if trajectory is not None:
+                cam = pl.get_camera_observation(t).filtered_object_pose
+                sc["rrc_score"] -= mct.evaluate_state(trajectory, t, cam.position)
+                if task == "pro":
+                    goal = mct.get_active_goal(trajectory, t)
+                    gpose = move_cube.Pose(goal[:3], goal[3:])
+                    apose = move_cube.Pose(cam.position, cam.orientation)
+                    sc["rrc2020_score"] -= move_cube.evaluate_state(gpose, apose, 4)
+                    sc["pos_dev"] += np.linalg.norm(goal[:3] - cam.position)
+                    sc["ori_dev"] += (Rotation.from_quat(goal[3:]).inv()
+                                      * Rotation.from_quat(cam.orientation)).magnitude()
+        record(t)
+        scores.append(sc)
+    return np.array(rows), scores
+
+
+def _env_our_run(e, actions, seed, options=None):
+    """Same quantities from our env (robot state of the observation, held pose, true pose)."""
+    obs, _ = e.reset(seed=seed, options=options)
+    rows, infos = [], []
+
+    def record(o):
+        q, dq, tau = e.robot_state()
+        true_pos, true_orn = e.cube_state()
+        rows.append(np.concatenate([q, dq, tau, o["observation"][27:34], true_pos, true_orn]))
+
+    record(obs)
+    for a in actions:
+        obs, _, _, _, info = e.step(a)
+        record(obs)
+        infos.append(info)
+    return np.array(rows), infos
+
+
+def _env_actions(seed, n):
+    return np.random.default_rng(seed).uniform(-0.397, 0.397, (n, 9)).astype(np.float32)
+
+
+# the paper's rewards, written out independently of env.py (Eq. 3-6)
+def _env_r_xy(ag, g, thr=0.02):
+    return -1.0 if math.dist(ag[:2], g[:2]) > thr else 0.0
+
+
+def _env_r_z(ag, g, a=20.0):
+    dz = g[2] - ag[2]
+    return -a * abs(dz) if g[2] > ag[2] else -(a / 2) * abs(dz)
+
+
+def _env_angle(q1, q2):
+    return (Rotation.from_quat(q1).inv() * Rotation.from_quat(q2)).magnitude()
+
+
+# ------------------------------------------------------------------------------------------------
+# same physics as the official platform
+# ------------------------------------------------------------------------------------------------
+
+
+def test_env_bit_identical_to_official_platform_across_exact_reset():
+    e = env.make("position", reset_mode="exact")
+    moved = 0.0
+    for ep, seed in enumerate([1, 7]):
+        acts = _env_actions(100 + ep, 40)
+        ours, _ = _env_our_run(e, acts, seed)
+        ref, _ = _env_ref_run(e.unwrapped.initial_cube_pose, acts)
+        # joint q, dq, applied torque, camera pose and the true cube pose at every agent step
+        assert np.array_equal(ours, ref), f"episode {ep}: first diff at step {np.argmax(np.any(ours != ref, 1))}"
+        moved = max(moved, np.abs(ref[:, 27:30] - ref[0, 27:30]).max())
+    assert moved > 0.01  # the fingers pushed the cube: contacts were exercised
+    # the inplace mode starts from the same freshly built world: its first episode is identical too
+    acts = _env_actions(100, 40)
+    first, _ = _env_our_run(env.make("position", reset_mode="inplace"), acts, 1)
+    assert np.array_equal(first, _env_ref_run(_env_pose_of(1), acts)[0])
+
+
+def _env_pose_of(seed):
+    e = env.make("position", reset_mode="exact")
+    e.reset(seed=seed)
+    pose = e.unwrapped.initial_cube_pose
+    e.close()
+    return pose
+
+
+def test_env_negative_control_float64_torques_diverge(monkeypatch):
+    acts = _env_actions(100, 40)
+    pose = _env_pose_of(1)
+    ref, _ = _env_ref_run(pose, acts)
+    monkeypatch.setattr(env, "_TORQUE_DTYPE", np.float64)
+    ours, _ = _env_our_run(env.make("position", reset_mode="exact"), acts, 1)
+    assert not np.array_equal(ours, ref)
+
+
+def test_env_render_marker_does_not_change_physics():
+    acts = _env_actions(3, 6)
+    a, b = env.make("pro", reset_mode="exact"), env.make("pro", reset_mode="exact")
+    a.reset(seed=5)
+    b.reset(seed=5)
+    for act in acts:
+        img = a.render()
+        a.step(act)
+        b.step(act)
+        assert np.array_equal(a.cube_state()[0], b.cube_state()[0])
+        assert np.array_equal(a.robot_state()[0], b.robot_state()[0])
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8 and img.std() > 5
+
+
+# ------------------------------------------------------------------------------------------------
+# RRC evaluation scores
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("task", ["position", "pro"])
+def test_env_rrc_scores_equal_official_evaluate_state(task):
+    rng = np.random.default_rng(11)
+    g = [env.sample_goal(task, rng) for _ in range(4)]
+    traj = [(0, g[0]), (75, g[1]), (130, g[2]), (200, g[3])]  # switches inside and at step ends
+    e = env.make(task, mode="rrc", reset_mode="exact")
+    acts = _env_actions(4, 6)
+    ours, infos = _env_our_run(e, acts, 0, options={"trajectory": traj})
+    assert np.allclose(e.unwrapped.initial_cube_pose[0], mct.INITIAL_CUBE_POSITION, rtol=0, atol=0)
+    ref, ref_scores = _env_ref_run(e.unwrapped.initial_cube_pose, acts, traj, task)
+    assert np.array_equal(ours, ref)
+    keys = ["rrc_score"] + (["rrc2020_score", "pos_dev", "ori_dev"] if task == "pro" else [])
+    for info, sc in zip(infos, ref_scores):
+        for k in keys:
+            assert info[k] == pytest.approx(sc[k], rel=1e-12, abs=1e-12), k
+    assert e.unwrapped.max_steps * 50 == mct.EPISODE_LENGTH
+
+
+def test_env_pose_every_step_equals_official_1000_fps_camera():
+    rng = np.random.default_rng(12)
+    traj = [(0, env.sample_goal("pro", rng)), (120, env.sample_goal("pro", rng))]
+    e = env.make("pro", pose_every_step=True, reset_mode="exact", noisy_reset=False)
+    acts = _env_actions(8, 4)
+    ours, infos = _env_our_run(e, acts, 0, options={"trajectory": traj})
+    ref, ref_scores = _env_ref_run(e.unwrapped.initial_cube_pose, acts, traj, "pro", camera_fps=1000)
+    assert np.array_equal(ours, ref)
+    for info, sc in zip(infos, ref_scores):
+        for k in ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev"):
+            assert info[k] == pytest.approx(sc[k], rel=1e-12, abs=1e-12), k
+
+
+def test_env_rrc_trajectory_schedule_and_goals():
+    rng = np.random.default_rng(0)
+    for task, dim in (("position", 3), ("pro", 7)):
+        traj = env.sample_rrc_trajectory(task, rng)
+        assert [t for t, _ in traj] == [0, 30000, 40000, 50000, 60000, 70000, 80000, 90000, 100000, 110000]
+        for _, goal in traj:
+            assert goal.shape == (dim,)
+            move_cube.validate_goal(move_cube.Pose(goal[:3], goal[3:] if dim == 7 else [0, 0, 0, 1]))
+            if dim == 7:
+                assert goal[2] >= move_cube._cube_3d_radius
+    e = env.make("pro", mode="rrc")
+    obs, _ = e.reset(seed=2)
+    assert np.array_equal(obs["desired_goal"], e.unwrapped.trajectory[0][1])
+    assert np.allclose(obs["achieved_goal"][:3], mct.INITIAL_CUBE_POSITION)  # official start, no noise
+
+
+# ------------------------------------------------------------------------------------------------
+# rewards
+# ------------------------------------------------------------------------------------------------
+
+
+def test_env_paper_position_reward_hand_cases():
+    e = env.make("position").unwrapped
+    g = np.array([0.05, -0.03, 0.07])
+    assert e.compute_reward(g, g, None) == 0.0  # exactly on the goal
+    assert e.compute_reward(g + [0.019, 0, 0], g, None) == 0.0  # 1.9 cm off in xy
+    assert e.compute_reward(g + [0.021, 0, 0], g, None) == -1.0  # 2.1 cm off in xy
+    assert e.compute_reward(g - [0, 0, 0.01], g, None) == pytest.approx(-20 * 0.01)  # below: -a|dz|
+    assert e.compute_reward(g + [0, 0, 0.01], g, None) == pytest.approx(-10 * 0.01)  # above: -a/2|dz|
+    assert isinstance(e.compute_reward(g, g, None), float)
+
+
+def test_env_rewards_match_equations_on_batches():
+    rng = np.random.default_rng(3)
+    n = 64
+    g = np.stack([env.sample_goal("pro", rng) for _ in range(n)])
+    ag = g.copy()
+    ag[:, :3] += rng.normal(0, 0.02, (n, 3))
+    ag[:, 3:] = (Rotation.from_quat(g[:, 3:]) * Rotation.from_rotvec(rng.normal(0, 0.3, (n, 3)))).as_quat()
+    for reward in ("paper", "xyz_z", "sparse", "dis"):
+        for task, dim in (("position", 3), ("pro", 7)):
+            e = env.make(task, reward=reward).unwrapped
+            r = e.compute_reward(ag[:, :dim], g[:, :dim], None)
+            assert r.shape == (n,)
+            exp = []
+            for a_, g_ in zip(ag, g):
+                if reward in ("paper", "xyz_z"):
+                    v = _env_r_xy(a_, g_) + _env_r_z(a_, g_)
+                elif reward == "sparse":
+                    v = -1.0 if math.dist(a_[:3], g_[:3]) > 0.02 else 0.0
+                else:
+                    v = -math.dist(a_[:3], g_[:3])  # Eq. 6
+                if dim == 7:
+                    v += -1.0 if _env_angle(g_[3:], a_[3:]) > 0.384 else 0.0  # Eq. 5
+                exp.append(v)
+            assert np.allclose(r, exp, rtol=0, atol=1e-12), (reward, task)
+            lo, hi = e.reward_bounds
+            assert np.all((r >= lo) & (r <= hi))
+            # any leading shape, e.g. (B, T, G) from an episode buffer, and a single (G,) goal
+            assert e.compute_reward(ag[:, :dim].reshape(8, 8, dim), g[:, :dim].reshape(8, 8, dim), None).shape == (8, 8)
+            assert e.compute_reward(ag[0, :dim], g[0, :dim], None) == pytest.approx(exp[0])
+
+
+def test_env_orientation_reward_21_vs_23_degrees_and_quat_sign():
+    e = env.make("pro").unwrapped
+    g = np.concatenate([[0.0, 0.0, 0.08], Rotation.from_euler("xyz", [0.3, -0.2, 1.0]).as_quat()])
+    for deg, expected in ((21, 0.0), (23, -1.0)):
+        ag = g.copy()
+        ag[3:] = (Rotation.from_quat(g[3:]) * Rotation.from_euler("y", deg, degrees=True)).as_quat()
+        assert e.compute_reward(ag, g, None) == expected
+        ag[3:] *= -1  # q and -q are the same rotation
+        assert e.compute_reward(ag, g, None) == expected
+    q = Rotation.random(50, random_state=1).as_quat()
+    q2 = Rotation.random(50, random_state=2).as_quat()
+    oracle = (Rotation.from_quat(q).inv() * Rotation.from_quat(q2)).magnitude()
+    assert np.allclose(env.quat_angle(q, q2), oracle, rtol=0, atol=1e-9)
+
+
+def test_env_relabel_mask_window_and_bounds():
+    pos, pro = env.make("position").unwrapped, env.make("pro").unwrapped
+    assert pos.relabel_mask.tolist() == [True, True, False]
+    assert pro.relabel_mask.tolist() == [True, True, False, True, True, True, True]
+    for reward in ("xyz_z", "sparse", "dis"):
+        assert env.make("position", reward=reward).unwrapped.relabel_mask.all()
+        assert env.make("pro", reward=reward).unwrapped.relabel_mask.all()
+    assert pos.goal_window == 30 and pos.task == "position" and pro.task == "pro"
+    assert pos.reward_bounds == pytest.approx((-1 - 20 * 0.0675, 0.0))
+    assert pro.reward_bounds == pytest.approx((-2 - 20 * 0.0675, 0.0))
+    assert pos.settings.xy_threshold == 0.02 and pos.settings.ori_threshold == 0.384
+
+
+# ------------------------------------------------------------------------------------------------
+# episodes, goals, info, observation
+# ------------------------------------------------------------------------------------------------
+
+
+def test_env_goal_schedule_info_and_time_index():
+    e = env.make("pro", episode_steps=6, steps_per_goal=2)
+    obs, info = e.reset(seed=4)
+    traj = e.unwrapped.trajectory
+    assert [t for t, _ in traj] == [0, 100, 200] and info["time_index"] == 0
+    for _, goal in traj:  # difficulty-4 goal space
+        move_cube.validate_goal(move_cube.Pose(goal[:3], goal[3:]))
+        assert goal[2] >= move_cube._cube_3d_radius
+    for k in range(6):
+        goal_before = obs["desired_goal"]
+        assert np.array_equal(goal_before, traj[min(k // 2, 2)][1])
+        obs, r, term, trunc, info = e.step(np.zeros(9, np.float32))
+        ag = obs["achieved_goal"]
+        assert info["time_index"] == 50 * (k + 1)
+        assert r == e.unwrapped.compute_reward(ag, goal_before, None)  # reward vs the chosen-for goal
+        assert info["pos_error"] == pytest.approx(np.linalg.norm(ag[:3] - goal_before[:3]))
+        assert info["xy_error"] == pytest.approx(np.linalg.norm(ag[:2] - goal_before[:2]))
+        assert info["ori_error"] == pytest.approx(_env_angle(goal_before[3:], ag[3:]))
+        ok = info["pos_error"] <= 0.02 and info["ori_error"] <= 0.384
+        assert info["is_success"] == float(ok)
+        assert not term and trunc == (k == 5)
+    with pytest.raises(RuntimeError, match="reset"):
+        e.step(np.zeros(9, np.float32))
+
+
+def test_env_success_on_goal_and_observation_layout():
+    # a goal exactly at the cube start: success from step one (cube rests, fingers far away)
+    start = (np.array([0.01, 0.02, 0.0325]), np.array([0.0, 0.0, 0.0, 1.0]))
+    e = env.make("position", episode_steps=4)
+    traj = [(0, start[0].copy())]
+    obs, _ = e.reset(seed=0, options={"trajectory": traj, "cube_pose": start})
+    o = obs["observation"]
+    assert o.shape == (41,) and np.array_equal(o[27:30], start[0]) and np.array_equal(o[34:], np.zeros(7))
+    assert np.array_equal(o[:9], env.Q_INIT.astype(np.float64)) and np.array_equal(o[9:27], np.zeros(18))
+    obs, r, _, _, info = e.step(np.zeros(9, np.float32))
+    assert info["is_success"] == 1.0 and info["pos_error"] < 1e-3 and r == pytest.approx(0.0, abs=0.02)
+    # the held pose changes only on camera frames (t = 100, 200, ...) and the velocity features
+    # keep the last non-zero change (FACTS 1.6)
+    e2 = env.make("position", episode_steps=6)
+    obs, _ = e2.reset(seed=2)
+    poses, vels = [obs["observation"][27:34]], [obs["observation"][34:]]
+    for a in _env_actions(9, 6):
+        obs, *_ = e2.step(a)
+        poses.append(obs["observation"][27:34])
+        vels.append(obs["observation"][34:])
+    for k in range(1, 7):
+        if k % 2 == 1:
+            assert np.array_equal(poses[k], poses[k - 1]) and np.array_equal(vels[k], vels[k - 1])
+        elif not np.array_equal(poses[k], poses[k - 1]):
+            assert np.array_equal(vels[k], poses[k] - poses[k - 1])
+
+
+def test_env_domain_randomization_noise_only_in_policy_input():
+    e = env.make("position", domain_randomization=True, episode_steps=6)
+    u = e.unwrapped
+    obs, _ = e.reset(seed=3)
+    # the clean pose (set by the reset) is the achieved goal; the policy sees a noisy one
+    assert np.array_equal(obs["achieved_goal"], np.array(u.initial_cube_pose[0]))
+    d = obs["observation"][27:30] - obs["achieved_goal"]
+    assert 0 < np.abs(d).max() <= 0.002
+    scale = u.initial_cube_pose[0][2] / 0.0325
+    assert 0.95 <= scale <= 1.025 and scale != 1.0
+    mass = pybullet.getDynamicsInfo(u._cube, -1, physicsClientId=u._cid)[0]
+    assert 0.0705 <= mass <= 0.1175 and mass != 0.094
+    # step_size 1: the camera frame at substep t = 100 k captures the pose before that substep, i.e.
+    # the true pose read after the agent step that ended at t - 1: an exact, clean oracle
+    e = env.make("position", domain_randomization=True, step_size=1, episode_steps=210)
+    obs, _ = e.reset(seed=4)
+    rng, frames = np.random.default_rng(0), 0
+    for _ in range(210):
+        before, goal = e.unwrapped.cube_state()[0], obs["desired_goal"]
+        obs, _, _, _, info = e.step(rng.uniform(-0.3, 0.3, 9).astype(np.float32))
+        if info["time_index"] % 100 == 0:
+            frames += 1
+            assert np.array_equal(obs["achieved_goal"], before)
+            noise = obs["observation"][27:30] - obs["achieved_goal"]
+            assert 0 < np.abs(noise).max() <= 0.002
+        assert info["pos_error"] == pytest.approx(np.linalg.norm(obs["achieved_goal"] - goal))
+        assert np.abs(obs["observation"][:9] - e.unwrapped.robot_state()[0]).max() <= 0.005 + 1e-12
+    assert frames == 2
+
+
+def test_env_check_env_both_tasks_and_reset_modes():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for task in ("position", "pro"):
+            check_env(env.make(task), skip_render_check=True)
+        check_env(env.make("pro", reset_mode="exact"), skip_render_check=True)
+        e = env.make("position")
+        obs, _ = e.reset(seed=0)
+        assert e.observation_space.contains(obs) and obs["desired_goal"].shape == (3,)
+        assert env.make("pro").observation_space["desired_goal"].shape == (7,)
+
+
+def test_env_bad_actions_and_settings_raise():
+    e = env.make("position")
+    e.reset(seed=0)
+    for bad in (np.zeros(8), np.zeros((1, 9)), np.full(9, np.nan), np.r_[np.zeros(8), np.inf], np.full(9, 0.5)):
+        with pytest.raises(ValueError):
+            e.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        e.step(np.zeros(8))
+    with pytest.raises(ValueError, match="unknown env setting"):
+        env.make("position", episode_len=5)
+    with pytest.raises(ValueError, match="task"):
+        env.make("cube")
+    with pytest.raises(ValueError, match="trajectory"):
+        e.reset(seed=0, options={"trajectory": [(10, np.zeros(3))]})
+
+
+def test_env_inplace_reset_restores_start_state_same_physics():
+    a = env.make("pro", reset_mode="inplace", episode_steps=5)
+    b = env.make("pro", reset_mode="exact", episode_steps=5)
+    a.reset(seed=1)
+    for act in _env_actions(1, 5):
+        a.step(act)
+    for seed in (9, 10, 11):
+        obs, _ = a.reset(seed=seed)
+        obs_b, _ = b.reset(seed=seed)
+        assert np.array_equal(obs["observation"][:27], obs_b["observation"][:27])
+        assert np.array_equal(obs["observation"][:9], env.Q_INIT.astype(np.float64))
+        assert np.allclose(obs["achieved_goal"], obs_b["achieved_goal"], rtol=0, atol=1e-15)
+        # same physics model, equal up to rounding-level effects of the kept contact caches (before
+        # the fingers reach the cube: contact dynamics are chaotic and amplify them, SIMULATOR.md 3)
+        for act in _env_actions(seed, 2):
+            a.step(act)
+            b.step(act)
+            assert np.abs(a.cube_state()[0] - b.cube_state()[0]).max() < 1e-4
+            assert np.abs(a.robot_state()[0] - b.robot_state()[0]).max() < 1e-4
+
+
+# ================================================================================================
+# her.py and ddpg.py: the learner (issue 3)
+# ================================================================================================
+torch.set_num_threads(1)
+
+
+# ------------------------------------------------------------------------------------------------
+# HER on hand-built episodes
+# ------------------------------------------------------------------------------------------------
+def _her_episodes(n_ep=7, T=90, window=30):
+    """Episodes whose arrays encode where they come from.
+
+    obs[e, t]  = [e, t]                      (decodes the sampled episode and step)
+    ag[e, t]   = [1000 e + t, -(1000 e + t), 5 + 0.01 t]   (decodes the step an achieved goal is from)
+    g[e, t]    = [-7 - w, 7 + w, 0.5 + 0.1 e], w = t // window (one goal per window, never equal to ag)
+    """
+    e = np.arange(n_ep)[:, None].astype(np.float64)
+    t1 = np.arange(T + 1)[None, :].astype(np.float64)
+    t = np.arange(T)[None, :]
+    obs = np.stack(np.broadcast_arrays(e, t1), axis=-1)
+    code = 1000 * e + t1
+    ag = np.stack([code, -code, 5 + 0.01 * np.broadcast_to(t1, code.shape)], axis=-1)
+    w = np.broadcast_to(t // window, (n_ep, T)).astype(np.float64)
+    g = np.stack([-7 - w, 7 + w, np.broadcast_to(0.5 + 0.1 * e, (n_ep, T))], axis=-1)
+    actions = np.zeros((n_ep, T, 2))
+    return {"obs": obs, "ag": ag, "g": g, "actions": actions}
+
+
+def _her_reward(ag, g, info):
+    """-[||ag - g|| > 0.5] over the last axis (a sparse reward; the oracle is written separately)."""
+    return -(np.linalg.norm(ag - g, axis=-1) > 0.5).astype(np.float32)
+
+
+def _her_sample(episodes, n, future_p=0.8, mask=(True, True, False), window=30, seed=0):
+    calls = []
+
+    def reward_fn(ag, g, info):
+        calls.append((ag.shape, g.shape, info))
+        return _her_reward(ag, g, info)
+
+    out = her.sample_her_transitions(episodes, n, future_p, None if mask is None else np.array(mask), window,
+                                     reward_fn, np.random.default_rng(seed))
+    return out, calls
+
+
+def test_her_future_goal_from_own_window_only():
+    T, window = 90, 30
+    eps = _her_episodes(T=T, window=window)
+    out, _ = _her_sample(eps, 20000, window=window)
+    e = out["obs"][:, 0].astype(int)
+    t = out["obs"][:, 1].astype(int)
+    orig = eps["g"][e, t]
+    relabelled = np.any(out["g"][:, :2] != orig[:, :2], axis=1)
+    assert relabelled.any()
+    # decode the step the hindsight goal came from; it must be an achieved goal of the SAME episode
+    code = out["g"][relabelled, 0].astype(int)
+    np.testing.assert_array_equal(out["g"][relabelled, 1], -code)
+    src_e, src_t = code // 1000, code % 1000
+    np.testing.assert_array_equal(src_e, e[relabelled])
+    tr = t[relabelled]
+    t_end = np.array([window * math.ceil((x + 1) / window) for x in tr])
+    assert np.all(src_t >= tr + 1) and np.all(src_t <= t_end)
+    # never another goal's window: the source step lies in the same window, or is its end (T_end)
+    assert np.all((src_t - 1) // window == tr // window)
+    # both ends are reachable (T_end is included; t + 1 too)
+    assert np.any(src_t == t_end) and np.any(src_t == tr + 1)
+    # roughly uniform over {t+1..T_end}: for t = 0 the mean source step is (1 + 30) / 2
+    assert abs(src_t[tr == 0].mean() - 15.5) < 3.0
+
+
+def test_her_z_never_changes_with_xy_mask():
+    eps = _her_episodes()
+    out, _ = _her_sample(eps, 20000, mask=(True, True, False))
+    e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+    np.testing.assert_array_equal(out["g"][:, 2], eps["g"][e, t, 2])
+    assert np.any(out["g"][:, 0] != eps["g"][e, t, 0])
+
+
+def test_her_relabel_fraction_is_future_p():
+    eps = _her_episodes()
+    for p in (0.8, her.future_p_from_replay_k(4)):
+        out, _ = _her_sample(eps, 40000, future_p=p, seed=3)
+        e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+        frac = np.mean(np.any(out["g"] != eps["g"][e, t], axis=1))
+        assert abs(frac - 0.8) < 0.02, frac
+
+
+def test_her_g_next_is_g_and_rewards_recomputed_in_one_call():
+    eps = _her_episodes()
+    out, calls = _her_sample(eps, 5000, seed=5)
+    np.testing.assert_array_equal(out["g_next"], out["g"])
+    assert len(calls) == 1 and calls[0][0] == (5000, 3) and calls[0][2] is None
+    e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+    np.testing.assert_array_equal(out["obs_next"], eps["obs"][e, t + 1])
+    np.testing.assert_array_equal(out["ag_next"], eps["ag"][e, t + 1])
+    np.testing.assert_array_equal(out["actions"], eps["actions"][e, t])
+    # oracle: the reward of every sample, written out per sample, on the relabelled goal
+    oracle = np.array([0.0 if np.sqrt(np.sum((eps["ag"][a, b + 1] - gg) ** 2)) <= 0.5 else -1.0
+                       for a, b, gg in zip(e, t, out["g"])])
+    np.testing.assert_array_equal(out["r"], oracle)
+    assert out["r"].shape == (5000,)
+
+
+def test_her_relabelled_next_step_goal_gives_zero_reward():
+    """A goal relabelled with ag[t+1] is achieved by the transition: r = 0 under the full mask."""
+    eps = _her_episodes()
+    out, _ = _her_sample(eps, 20000, mask=None, seed=2)
+    e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+    hit = np.all(out["g"] == eps["ag"][e, t + 1], axis=1)
+    assert hit.sum() > 100
+    assert np.all(out["r"][hit] == 0.0)
+    assert np.all(out["r"][~np.any(out["g"] != eps["g"][e, t], axis=1)] == -1.0)
+
+
+def test_her_future_p_zero_relabels_nothing():
+    eps = _her_episodes()
+    out, _ = _her_sample(eps, 10000, future_p=0.0)
+    e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+    np.testing.assert_array_equal(out["g"], eps["g"][e, t])
+    assert np.all(out["r"] == -1.0)
+
+
+def test_her_generic_env_relabels_all_within_whole_episode():
+    class _Plain(gym.Env):
+        pass
+
+    T = 50
+    mask, window = her.env_her_params(_Plain(), T)
+    assert mask is None and window == T
+    eps = _her_episodes(T=T, window=1000)
+    out, _ = _her_sample(eps, 20000, mask=mask, window=window)
+    e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+    rel = np.any(out["g"] != eps["g"][e, t], axis=1)
+    src_t = out["g"][rel, 0].astype(int) % 1000
+    np.testing.assert_array_equal(out["g"][rel], eps["ag"][e[rel], src_t])  # all 3 components replaced
+    assert src_t.max() == T and np.any(src_t - t[rel] > 30)  # windows span the whole episode
+
+    class _Cube(gym.Env):
+        relabel_mask = np.array([True, True, False])
+        goal_window = 30
+
+    mask, window = her.env_her_params(_Cube(), 90)
+    np.testing.assert_array_equal(mask, [True, True, False])
+    assert window == 30
+
+
+def test_her_window_not_dividing_T_is_capped_at_T():
+    T = 40
+    eps = _her_episodes(T=T, window=30)
+    out, _ = _her_sample(eps, 20000, window=30)
+    e, t = out["obs"][:, 0].astype(int), out["obs"][:, 1].astype(int)
+    rel = np.any(out["g"][:, :2] != eps["g"][e, t, :2], axis=1)
+    src_t = out["g"][rel, 0].astype(int) % 1000
+    late = t[rel] >= 30
+    assert np.all(src_t[late] <= T) and np.any(src_t[late] == T) and np.all(src_t[~late] <= 30)
+
+
+def test_her_buffer_store_sample_and_random_overwrite():
+    T, cap = 10, 8
+    rng = np.random.default_rng(0)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=cap * T, rng=rng)
+    assert buf.capacity == cap and buf.n_episodes == 0
+
+    def episode(i, b=1):
+        ids = np.arange(i, i + b, dtype=np.float64)
+        return {"obs": np.broadcast_to(ids[:, None, None], (b, T + 1, 2)).copy(),
+                "ag": np.broadcast_to(ids[:, None, None], (b, T + 1, 3)).copy(),
+                "g": np.broadcast_to(-ids[:, None, None] - 1, (b, T, 3)).copy(),
+                "actions": np.zeros((b, T, 2))}
+
+    buf.store(episode(0, 3))
+    assert buf.n_episodes == 3 and buf.n_transitions == 30
+    s = buf.sample(2000, 0.8, None, T, _her_reward)
+    assert set(np.unique(s["obs"][:, 0])) == {0.0, 1.0, 2.0}  # never an empty slot
+    buf.store(episode(3, 5))
+    assert buf.n_episodes == cap
+    first_overwritten = []
+    for i in range(8, 208):
+        buf.store(episode(i))
+        assert buf.n_episodes == cap and buf.n_transitions == cap * T
+        ids = buf.data["obs"][:, 0, 0]
+        assert i in ids  # the new episode is stored
+        first_overwritten.append(int(np.flatnonzero(ids == i)[0]))
+    counts = np.bincount(first_overwritten, minlength=cap)
+    assert np.all(counts > 5)  # every slot gets overwritten: random, not a FIFO pointer stuck in order
+    assert len(set(first_overwritten[:cap])) < cap  # 8 random draws out of 8 slots almost surely repeat one
+    with pytest.raises(ValueError, match="shape"):
+        buf.store({"obs": np.zeros((1, T, 2)), "ag": np.zeros((1, T + 1, 3)), "g": np.zeros((1, T, 3)),
+                   "actions": np.zeros((1, T, 2))})
+    with pytest.raises(ValueError, match="empty"):
+        her.ReplayBuffer(T, 2, 3, 2, size=80).sample(4, 0.8, None, T, _her_reward)
+
+
+def test_her_sampling_never_copies_the_buffer():
+    """Peak memory of one sample() is a few batch-sized arrays, far below one copy of the filled part."""
+    T, n = 90, 3000
+    buf = her.ReplayBuffer(T, 41, 3, 9, size=4000 * T, rng=np.random.default_rng(0))
+    for _ in range(n // 500):
+        buf.store({"obs": np.ones((500, T + 1, 41), np.float32), "ag": np.ones((500, T + 1, 3), np.float32),
+                   "g": np.zeros((500, T, 3), np.float32), "actions": np.zeros((500, T, 9), np.float32)})
+    filled_bytes = sum(v[:n].nbytes for v in buf.data.values())  # ~ 60 MB
+    buf.sample(256, 0.8, np.array([True, True, False]), 30, _her_reward)
+    tracemalloc.start()
+    for _ in range(5):
+        buf.sample(256, 0.8, np.array([True, True, False]), 30, _her_reward)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < filled_bytes / 50, (peak, filled_bytes)
+
+
+# ------------------------------------------------------------------------------------------------
+# Normalizer
+# ------------------------------------------------------------------------------------------------
+def test_normalizer_matches_numpy_reference_math():
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (10, 57, 33)]
+    chunks[1][0, 0] = 1e4  # clipped to 200 before it enters the sums
+    chunks[2][:, 3] = 0.7  # no spread at all in the last chunk for dim 3
+    norm = ddpg.Normalizer(4, eps=0.01, clip_range=5.0, clip_obs=200.0)
+    for c in chunks:
+        norm.update(c)
+        norm.recompute_stats()
+    x = np.clip(np.concatenate(chunks), -200, 200)
+    count = 1 + len(x)  # total_count starts at 1 (reference)
+    mean = x.sum(0) / count
+    std = np.sqrt(np.maximum(0.01 ** 2, (x ** 2).sum(0) / count - mean ** 2))
+    np.testing.assert_allclose(norm.mean, mean, rtol=1e-12)
+    np.testing.assert_allclose(norm.std, std, rtol=1e-12)
+    v = rng.normal(3.0, 30.0, size=(100, 4))
+    np.testing.assert_allclose(norm.normalize(v), np.clip((v - mean) / std, -5, 5), rtol=1e-5, atol=1e-5)
+    assert norm.normalize(v).dtype == np.float32
+    # a constant input dimension hits the std floor eps
+    n2 = ddpg.Normalizer(2)
+    n2.update(np.full((50, 2), 4.0))
+    n2.recompute_stats()
+    np.testing.assert_allclose(n2.mean, 200.0 / 51)
+    np.testing.assert_allclose(n2.std, np.sqrt(max(1e-4, 800.0 / 51 - (200.0 / 51) ** 2)))
+    # state round trip (also through lists), and per-dimension counts
+    sd = norm.state_dict()
+    n3 = ddpg.Normalizer(4)
+    n3.load_state_dict({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in sd.items()})
+    np.testing.assert_array_equal(n3.mean, norm.mean)
+    np.testing.assert_array_equal(n3.std, norm.std)
+    sd["count"] = np.array([1.0, 2.0, 4.0, 8.0])
+    sd["sum"] = np.array([2.0, 2.0, 2.0, 2.0])
+    sd["sumsq"] = np.array([4.0, 4.0, 4.0, 4.0])
+    n3.load_state_dict(sd)
+    np.testing.assert_allclose(n3.mean, [2.0, 1.0, 0.5, 0.25])
+    n3.update(np.ones((2, 4)))
+    n3.recompute_stats()
+    np.testing.assert_allclose(n3.mean, np.array([4.0, 4.0, 4.0, 4.0]) / np.array([3.0, 4.0, 6.0, 10.0]))
+    with pytest.raises(ddpg.CheckpointError, match="dimensions"):
+        ddpg.Normalizer(5).load_state_dict(norm.state_dict())
+
+
+# ------------------------------------------------------------------------------------------------
+# DDPG math
+# ------------------------------------------------------------------------------------------------
+def _ddpg_batch(rng, B=64, obs_dim=5, goal_dim=3, act_dim=2, max_action=0.5):
+    return {"obs": rng.normal(size=(B, obs_dim)).astype(np.float32), "g": rng.normal(size=(B, goal_dim)).astype(np.float32),
+            "actions": rng.uniform(-max_action, max_action, (B, act_dim)).astype(np.float32),
+            "obs_next": rng.normal(size=(B, obs_dim)).astype(np.float32),
+            "r": -rng.integers(0, 2, B).astype(np.float32)}
+
+
+def _ddpg_agent(seed=0, max_action=0.5, **cfg):
+    torch.manual_seed(seed)
+    return ddpg.DDPG(5, 3, 2, max_action, ddpg.DDPGConfig(**cfg), reward_bounds=(-1.0, 0.0))
+
+
+def test_ddpg_networks_are_the_paper_architecture():
+    agent = ddpg.DDPG(41, 3, 9, 0.397, reward_bounds=(-1.0, 0.0))
+    assert ddpg.DDPG(41, 3, 9, 0.397, reward_bounds=(-2.35, 0.0)).clip_return == pytest.approx((-117.5, 0.0))
+    lin = [m for m in agent.actor.net if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in lin] == [(44, 256), (256, 256), (256, 256), (256, 9)]
+    assert agent.actor.net[0] is lin[0]
+    assert sum(isinstance(m, torch.nn.ReLU) for m in agent.actor.net) == 3
+    lin_c = [m for m in agent.critic.net if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in lin_c] == [(53, 256), (256, 256), (256, 256), (256, 1)]
+    x = torch.randn(7, 44) * 100
+    a = agent.actor(x)
+    torch.testing.assert_close(a, 0.397 * torch.tanh(agent.actor.net(x)))
+    act = torch.rand(7, 9) * 0.794 - 0.397
+    torch.testing.assert_close(agent.critic(x, act), agent.critic.net(torch.cat([x, act / 0.397], 1)))
+    assert agent.clip_return == pytest.approx((-50.0, 0.0))
+    c = ddpg.DDPGConfig()
+    assert (c.gamma, c.lr_actor, c.lr_critic, c.polyak, c.action_l2, c.batch_size, c.noise_eps, c.random_eps,
+            c.clip_obs, c.clip_range) == (0.98, 1e-3, 1e-3, 0.95, 1.0, 256, 0.2, 0.3, 200.0, 5.0)
+    assert agent.actor_optim.defaults["lr"] == 1e-3 and agent.critic_optim.defaults["lr"] == 1e-3
+
+
+def test_ddpg_update_losses_target_clamp_and_step_order():
+    rng = np.random.default_rng(0)
+    agent = _ddpg_agent()
+    b = _ddpg_batch(rng)
+    b["g_next"] = b["g"]
+    agent.o_norm.update(b["obs"])
+    agent.g_norm.update(b["g"])
+    agent.o_norm.recompute_stats()
+    agent.g_norm.recompute_stats()
+    with torch.no_grad():  # make Q' large and positive so the upper clamp (0) binds for many samples
+        agent.critic_target.net[-1].bias.fill_(30.0)
+    before = copy.deepcopy(agent)
+    info = agent.update(b)
+
+    # oracle, written out from the paper / FACTS 4.4 with the pre-update networks
+    def norm(n, v):
+        return torch.tensor(np.clip((np.clip(v, -200, 200) - n.mean) / n.std, -5, 5), dtype=torch.float32)
+
+    x = torch.cat([norm(before.o_norm, b["obs"]), norm(before.g_norm, b["g"])], 1)
+    xn = torch.cat([norm(before.o_norm, b["obs_next"]), norm(before.g_norm, b["g"])], 1)
+    a = torch.tensor(b["actions"])
+    r = torch.tensor(b["r"])[:, None]
+    with torch.no_grad():
+        qn = before.critic_target.net(torch.cat([xn, before.actor_target(xn) / 0.5], 1))
+        y_raw = r + 0.98 * qn
+        y = torch.minimum(torch.maximum(y_raw, torch.tensor(-50.0)), torch.tensor(0.0))
+        assert (y_raw > 0).any()  # the clamp matters here
+        q = before.critic.net(torch.cat([x, a / 0.5], 1))
+        critic_loss = ((q - y) ** 2).mean()
+        pi = 0.5 * torch.tanh(before.actor.net(x))
+        actor_loss = -before.critic.net(torch.cat([x, pi / 0.5], 1)).mean() + 1.0 * ((pi / 0.5) ** 2).mean()
+    assert info["critic_loss"] == pytest.approx(critic_loss.item(), rel=1e-5)
+    assert info["actor_loss"] == pytest.approx(actor_loss.item(), rel=1e-5)
+    assert info["q_mean"] == pytest.approx(q.mean().item(), rel=1e-5)
+    # the actor step used the critic from BEFORE the critic step: replay with torch.optim by hand
+    ref = copy.deepcopy(before)
+    pi = ref.actor(x)
+    loss_a = -ref.critic(x, pi).mean() + ((pi / 0.5) ** 2).mean()
+    ref.actor_optim.zero_grad()
+    loss_a.backward()
+    ref.actor_optim.step()
+    for p, q_ in zip(agent.actor.parameters(), ref.actor.parameters()):
+        torch.testing.assert_close(p, q_)
+    ref.critic_optim.zero_grad()
+    ((ref.critic(x, a) - y) ** 2).mean().backward()
+    ref.critic_optim.step()
+    for p, q_ in zip(agent.critic.parameters(), ref.critic.parameters()):
+        torch.testing.assert_close(p, q_)
+    # targets are untouched by update(); soft_update is polyak averaging
+    for p, q_ in zip(agent.critic_target.parameters(), before.critic_target.parameters()):
+        torch.testing.assert_close(p, q_)
+    agent.soft_update()
+    for tgt, net, old in ((agent.actor_target, agent.actor, before.actor_target),
+                          (agent.critic_target, agent.critic, before.critic_target)):
+        for pt, pn, po in zip(tgt.parameters(), net.parameters(), old.parameters()):
+            torch.testing.assert_close(pt, 0.95 * po + 0.05 * pn)
+
+
+def test_ddpg_act_exploration_rules():
+    rng = np.random.default_rng(0)
+    agent = _ddpg_agent(max_action=0.5)
+    obs, g = rng.normal(size=(20000, 5)), rng.normal(size=(20000, 3))
+    det = agent.act(obs, g)
+    assert det.shape == (20000, 2) and det.dtype == np.float32 and np.all(np.abs(det) <= 0.5)
+    single = agent.act(obs[0], g[0])
+    assert single.shape == (2,)
+    np.testing.assert_allclose(single, det[0], rtol=1e-6)
+    rand = agent.act(obs, g, explore=True, noise_eps=0.0, random_eps=0.3, rng=rng)
+    changed = np.any(rand != det, axis=1)
+    assert abs(changed.mean() - 0.3) < 0.02
+    assert abs(rand[changed].std() - 1.0 / np.sqrt(12)) < 0.01  # U(-0.5, 0.5) std
+    noisy = agent.act(obs, g, explore=True, noise_eps=0.2, random_eps=0.0, rng=rng)
+    d = (noisy - det)[np.abs(det) < 0.05]  # far from the bounds: plain N(0, (0.2 * 0.5)^2)
+    assert abs(d.std() - 0.1) < 0.005 and abs(d.mean()) < 0.005
+    wild = agent.act(obs, g, explore=True, noise_eps=2.0, random_eps=0.0, rng=rng)
+    assert np.all(np.abs(wild) <= 0.5) and np.mean(np.abs(wild) == 0.5) > 0.5  # clipped to +-max_action
+    with pytest.raises(ValueError, match="expects"):
+        agent.act(np.zeros(4), np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        agent.act(np.full(5, np.nan), np.zeros(3))
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkpoints
+# ------------------------------------------------------------------------------------------------
+def test_checkpoint_round_trip_and_policy(tmp_path):
+    rng = np.random.default_rng(1)
+    agent = _ddpg_agent(seed=1)
+    for _ in range(3):
+        b = _ddpg_batch(rng)
+        b["g_next"] = b["g"]
+        agent.update_normalizer(b)
+        agent.update(b)
+    agent.soft_update()
+    gen = np.random.default_rng(7)
+    ckpt = ddpg.build_checkpoint(agent, task="position", env_id=None, epoch=3, env_steps=1234,
+                                 config={"seed": 1}, rng={"numpy": gen.bit_generator.state, "torch": torch.get_rng_state()},
+                                 metrics={"success_rate": 0.5})
+    path = tmp_path / "sub" / "checkpoint.pt"
+    ddpg.save_checkpoint(path, ckpt)
+    assert sorted(os.listdir(path.parent)) == ["checkpoint.pt"]  # no temp file left behind
+    loaded = ddpg.load_checkpoint(path)
+    assert loaded["format"] == "ddpg-her-v1" and loaded["epoch"] == 3 and loaded["env_steps"] == 1234
+    assert loaded["dims"] == {"obs": 5, "goal": 3, "action": 2} and loaded["max_action"] == 0.5
+    g2 = np.random.default_rng()
+    g2.bit_generator.state = loaded["rng"]["numpy"]
+    assert g2.integers(1 << 62) == gen.integers(1 << 62)
+    other = _ddpg_agent(seed=99)
+    other.load_state_dict(loaded)
+    np.testing.assert_array_equal(ddpg.parameters_fingerprint(other), ddpg.parameters_fingerprint(agent))
+    np.testing.assert_array_equal(other.o_norm.mean, agent.o_norm.mean)
+    np.testing.assert_array_equal(other.g_norm.std, agent.g_norm.std)
+    # same optimizer state: one more identical update gives identical parameters
+    b = _ddpg_batch(rng)
+    b["g_next"] = b["g"]
+    agent.update(b)
+    other.update(b)
+    np.testing.assert_array_equal(ddpg.parameters_fingerprint(other), ddpg.parameters_fingerprint(agent))
+    # Policy and slim checkpoints
+    pol = ddpg.Policy.from_checkpoint(path)
+    obs, g = rng.normal(size=5), rng.normal(size=3)
+    ref = ddpg.load_checkpoint(path)
+    fresh = _ddpg_agent(seed=5)
+    fresh.load_state_dict(ref)
+    np.testing.assert_array_equal(pol({"observation": obs, "desired_goal": g, "achieved_goal": g}), fresh.act(obs, g))
+    slim = ddpg.slim_checkpoint(ref)
+    assert not {"actor_optim", "critic_optim", "actor_target", "critic_target", "rng"} & set(slim)
+    ddpg.save_checkpoint(tmp_path / "slim.pt", slim)
+    pol2 = ddpg.Policy.from_checkpoint(ddpg.load_checkpoint(tmp_path / "slim.pt"))
+    np.testing.assert_array_equal(pol2.act(obs, g), pol.act(obs, g))
+    fresh2 = _ddpg_agent(seed=6)
+    fresh2.load_state_dict(slim)  # targets default to the online nets
+    for p, q in zip(fresh2.actor_target.parameters(), fresh2.actor.parameters()):
+        torch.testing.assert_close(p, q)
+    with pytest.raises(ddpg.CheckpointError, match="dims"):
+        ddpg.DDPG(6, 3, 2, 0.5).load_state_dict(ref)
+
+
+class _CkptEvil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > " + os.path.join(tempfile.gettempdir(), "learner_pwned"),))
+
+
+def test_corrupted_checkpoints_raise_checkpoint_error(tmp_path):
+    agent = _ddpg_agent()
+    good = tmp_path / "good.pt"
+    ddpg.save_checkpoint(good, ddpg.build_checkpoint(agent))
+    raw = good.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
+    (tmp_path / "noise.pt").write_bytes(np.random.default_rng(0).bytes(5000))
+    (tmp_path / "empty.pt").write_bytes(b"")
+    torch.save({"hello": torch.zeros(2)}, tmp_path / "foreign.pt")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    with open(tmp_path / "evil.pt", "wb") as f:
+        pickle.dump(_CkptEvil(), f)
+    marker = os.path.join(tempfile.gettempdir(), "learner_pwned")
+    if os.path.exists(marker):
+        os.remove(marker)
+    for name in ("trunc.pt", "noise.pt", "empty.pt", "foreign.pt", "list.pt", "evil.pt", "missing.pt"):
+        with pytest.raises(ddpg.CheckpointError) as err:
+            ddpg.load_checkpoint(tmp_path / name)
+        msg = str(err.value)
+        assert name in msg and msg.endswith(".") and msg.count("\n") == 0, msg
+    assert not os.path.exists(marker)  # weights_only: the pickle's payload never ran
+    with pytest.raises(ddpg.CheckpointError):
+        ddpg.Policy.from_checkpoint(tmp_path / "trunc.pt")
+
+
+# ------------------------------------------------------------------------------------------------
+# Proof it learns: 2-D point mass, sparse reward, goals far from the start
+# ------------------------------------------------------------------------------------------------
+class _LearnPointEnv(gym.Env):
+    """2-D point mass: pos += 0.1 a, a in [-1, 1]^2; goal on a circle of radius 0.7 around the start
+    (within +-0.1 of the origin); sparse reward -[||pos - goal|| > 0.05]; 20 steps."""
+
+    T = 20
+
+    def __init__(self):
+        box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = gym.spaces.Dict(observation=gym.spaces.Box(-2.0, 2.0, (4,), np.float32),
+                                                 achieved_goal=box, desired_goal=box)
+        self.action_space = box
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        return -(d > 0.05).astype(np.float32)
+
+    def _obs(self):
+        return {"observation": np.concatenate([self.pos, self.goal - self.pos]).astype(np.float32),
+                "achieved_goal": self.pos.astype(np.float32), "desired_goal": self.goal.astype(np.float32)}
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-0.1, 0.1, 2)
+        ang = self.np_random.uniform(0.0, 2 * np.pi)
+        self.goal = 0.7 * np.array([np.cos(ang), np.sin(ang)])
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.pos = np.clip(self.pos + 0.1 * np.clip(action, -1.0, 1.0), -1.0, 1.0)
+        self.t += 1
+        o = self._obs()
+        r = float(self.compute_reward(o["achieved_goal"], o["desired_goal"], None))
+        return o, r, False, self.t >= self.T, {"is_success": float(r == 0.0)}
+
+
+def _learn_rollout(env, agent, rng, explore):
+    T = env.T
+    o, _ = env.reset(seed=int(rng.integers(1 << 31)))
+    ep = {"obs": np.zeros((1, T + 1, 4), np.float32), "ag": np.zeros((1, T + 1, 2), np.float32),
+          "g": np.zeros((1, T, 2), np.float32), "actions": np.zeros((1, T, 2), np.float32)}
+    for t in range(T):
+        ep["obs"][0, t], ep["ag"][0, t], ep["g"][0, t] = o["observation"], o["achieved_goal"], o["desired_goal"]
+        a = agent.act(o["observation"], o["desired_goal"], explore=explore, rng=rng)
+        ep["actions"][0, t] = a
+        o, _, _, _, info = env.step(a)
+    ep["obs"][0, T], ep["ag"][0, T] = o["observation"], o["achieved_goal"]
+    return ep, info["is_success"]
+
+
+def _learn_train(future_p, seed=0, epochs=24, cycles=10, batches=40):
+    """A flat DDPG + HER loop on the public API (like train.py, single worker)."""
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    env = _LearnPointEnv()
+    T = env.T
+    # hidden=64 instead of the paper's 256 keeps the test fast; everything else is the paper's config
+    agent = ddpg.DDPG(4, 2, 2, 1.0, ddpg.DDPGConfig(hidden=64), reward_bounds=(-1.0, 0.0))
+    buf = her.ReplayBuffer(T, 4, 2, 2, size=200_000, rng=rng)
+    mask, window = her.env_her_params(env, T)
+    for _ in range(epochs):
+        for _ in range(cycles):
+            eps = [_learn_rollout(env, agent, rng, True)[0] for _ in range(2)]
+            eps = {k: np.concatenate([e[k] for e in eps]) for k in eps[0]}
+            buf.store(eps)
+            agent.update_normalizer(her.sample_her_transitions(eps, T, future_p, mask, window, env.compute_reward, rng))
+            for _ in range(batches):
+                agent.update(buf.sample(agent.cfg.batch_size, future_p, mask, window, env.compute_reward))
+            agent.soft_update()
+    return float(np.mean([_learn_rollout(env, agent, rng, False)[1] for _ in range(100)]))
+
+
+def test_learns_point_mass_with_her():
+    assert _learn_train(future_p=0.8) >= 0.9
+
+
+def test_same_budget_without_her_stays_far_below():
+    assert _learn_train(future_p=0.0) <= 0.3
+
+
+# ------------------------------------------------------------------------------------------------
+# Two workers over torch.distributed (gloo)
+# ------------------------------------------------------------------------------------------------
+def _dist_worker(rank, world, init_file, out_dir):
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        res = {}
+        for sync in ("params", "grads"):
+            agent = _ddpg_agent(seed=100 + rank, sync=sync)  # different init on each worker ...
+            res[f"{sync}_init_differs"] = ddpg.parameters_fingerprint(agent).copy()
+            agent.o_norm.update(np.full((3, 5), float(rank + 1)))
+            agent.o_norm.recompute_stats(average=False)  # local statistics only: they differ too
+            ddpg.broadcast_from_rank0(agent)  # ... until rank 0's parameters are broadcast
+            res[f"{sync}_o_mean"] = agent.o_norm.mean.copy()
+            res[f"{sync}_start"] = copy.deepcopy(agent.state_dict())
+            rng = np.random.default_rng(rank)  # different data on each worker
+            batches = []
+            for i in range(6):
+                b = _ddpg_batch(rng)
+                b["g_next"] = b["g"]
+                batches.append(b)
+                agent.update(b)
+                if i == 0:
+                    res[f"{sync}_after_first"] = ddpg.parameters_fingerprint(agent)
+                if i % 3 == 2:
+                    agent.soft_update()
+            res[f"{sync}_batches"] = batches
+            res[f"{sync}_final"] = ddpg.parameters_fingerprint(agent)
+        # normalizer statistics are averaged across workers
+        norm = ddpg.Normalizer(3)
+        data = np.random.default_rng(10 + rank).normal(rank * 5.0, 1.0 + rank, size=(40 + 20 * rank, 3))
+        norm.update(data)
+        norm.recompute_stats()
+        res["norm_data"] = data
+        res["norm_mean"], res["norm_std"] = norm.mean, norm.std
+        with open(os.path.join(out_dir, f"rank{rank}.pkl"), "wb") as f:
+            pickle.dump(res, f)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_workers_stay_identical_with_params_and_grads_sync(tmp_path):
+    init_file = tmp_path / "dist_init"
+    mp.start_processes(_dist_worker, args=(2, str(init_file), str(tmp_path)), nprocs=2, join=True,
+                       start_method="spawn")
+    with open(tmp_path / "rank0.pkl", "rb") as f0, open(tmp_path / "rank1.pkl", "rb") as f1:
+        r0, r1 = pickle.load(f0), pickle.load(f1)
+    for sync in ("params", "grads"):
+        assert not np.array_equal(r0[f"{sync}_init_differs"], r1[f"{sync}_init_differs"])
+        np.testing.assert_array_equal(r0[f"{sync}_after_first"], r1[f"{sync}_after_first"])
+        np.testing.assert_array_equal(r0[f"{sync}_final"], r1[f"{sync}_final"])  # bit-identical
+        np.testing.assert_array_equal(r1[f"{sync}_o_mean"], np.full(5, 3.0 / 4))  # rank 0's: sum 3 / count 4
+        # control: the same updates in one process on each worker's data alone give different parameters
+        solo = []
+        for res in (r0, r1):
+            agent = _ddpg_agent(seed=0, sync=sync)
+            agent.load_state_dict(res[f"{sync}_start"])
+            agent.update(res[f"{sync}_batches"][0])
+            solo.append(ddpg.parameters_fingerprint(agent))
+        assert not np.allclose(solo[0], solo[1])
+        if sync == "params":  # oracle: the synced parameters are the mean of the two solo updates
+            np.testing.assert_allclose(r0["params_after_first"], (solo[0] + solo[1]) / 2, rtol=1e-5, atol=1e-6)
+    # normalizer: both workers hold the reference's averaged statistics (sums / world, count starts at 1)
+    d0, d1 = r0["norm_data"], r1["norm_data"]
+    count = 1 + (len(d0) + len(d1)) / 2
+    mean = (d0.sum(0) + d1.sum(0)) / 2 / count
+    std = np.sqrt(np.maximum(1e-4, ((d0 ** 2).sum(0) + (d1 ** 2).sum(0)) / 2 / count - mean ** 2))
+    for r in (r0, r1):
+        np.testing.assert_allclose(r["norm_mean"], mean, rtol=1e-10)
+        np.testing.assert_allclose(r["norm_std"], std, rtol=1e-10)
+    np.testing.assert_array_equal(r0["norm_mean"], r1["norm_mean"])
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))
+
+
+# ================================================================================================
+# train.py: workers, runs, failures (issue 3)
+# ================================================================================================
+_TRAIN_ROOT = Path(train.__file__).resolve().parent
+_TRAIN_T = 10  # steps per episode of the tiny env
+
+
+class _TrainPointEnv(gym.Env):
+    """2-D point mass: x' = clip(x + 0.1 a); sparse reward -[||ag - g|| > 0.05]; fixed 10 steps.
+
+    fail_rank / fail_step: the worker with that RANK raises (mode 'raise'), kills itself with
+    SIGKILL (mode 'die') or sleeps for an hour (mode 'hang') after fail_step steps; nan_reward: compute_reward returns NaN.
+    """
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self, fail_rank=-1, fail_step=0, mode="raise", nan_reward=False):
+        box = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
+        self.observation_space = gym.spaces.Dict({
+            "observation": gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float64),
+            "achieved_goal": box, "desired_goal": box})
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.fail_rank, self.fail_step, self.mode, self.nan_reward = fail_rank, fail_step, mode, nan_reward
+        self.steps = 0
+
+    def _obs(self):
+        return {"observation": np.concatenate([self.x, self.v]), "achieved_goal": self.x.copy(),
+                "desired_goal": self.g.copy()}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.v = np.zeros(2), np.zeros(2)
+        self.g = self.np_random.uniform(-0.5, 0.5, size=2)
+        return self._obs(), {}
+
+    def step(self, action):
+        self.steps += 1
+        if int(os.environ.get("RANK", "-1")) == self.fail_rank and self.steps >= self.fail_step:
+            if self.mode == "die":
+                os.kill(os.getpid(), signal.SIGKILL)
+            if self.mode == "hang":
+                time.sleep(3600)
+            raise ValueError("TrainPoint boom")
+        a = np.clip(np.asarray(action, dtype=np.float64), -1, 1)
+        self.v = 0.1 * a
+        self.x = np.clip(self.x + self.v, -1, 1)
+        r = float(self.compute_reward(self.x, self.g, None))
+        return self._obs(), r, False, False, {"is_success": float(r == 0.0)}
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        r = -(d > 0.05).astype(np.float64)
+        return r * np.nan if self.nan_reward else r
+
+
+for _id, _kw in {"TrainPoint-v0": {}, "TrainPointRaise-v0": {"fail_rank": 1, "fail_step": 75},
+                 "TrainPointDie-v0": {"fail_rank": 1, "fail_step": 25, "mode": "die"},
+                 "TrainPointHang-v0": {"fail_rank": 1, "fail_step": 25, "mode": "hang"},
+                 "TrainPointNaN-v0": {"nan_reward": True}}.items():
+    gym.register(_id, entry_point=_TrainPointEnv, max_episode_steps=_TRAIN_T, kwargs=_kw)
+
+
+def _train_run(tmp_path, *args, launcher=None, timeout=120):
+    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent),
+                                                        str(_TRAIN_ROOT)]))
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    cmd = (launcher or [sys.executable]) + [str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
+                                            "--no-tensorboard", *args]
+    return subprocess.run(cmd, cwd=_TRAIN_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
+                          check=False)
+
+
+_TRAIN_TINY = ["--env-id", "TrainPoint-v0", "--env-module", __name__, "--cycles", "3", "--batches",
+               "4", "--rollouts", "2", "--test-rollouts", "1", "--batch-size", "32", "--buffer-size",
+               "5000"]
+
+
+def _train_load(path):
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _train_progress(run):
+    with open(run / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _train_assert_same_agent(a, b):
+    for net in ("actor", "critic", "actor_target", "critic_target"):
+        assert a[net].keys() == b[net].keys()
+        for k in a[net]:
+            assert torch.equal(a[net][k], b[net][k]), f"{net}.{k} differs between workers"
+    for norm in ("o_norm", "g_norm"):
+        for k in ("sum", "sumsq", "count", "mean", "std"):
+            np.testing.assert_array_equal(np.asarray(a[norm][k]), np.asarray(b[norm][k]))
+
+
+def test_train_two_workers_identical_and_files(tmp_path):
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "2", "--epochs", "2", "--name", "two",
+                   "--save-worker-states")
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "two"
+    w0, w1 = _train_load(run / "worker0.pt"), _train_load(run / "worker1.pt")
+    _train_assert_same_agent(w0, w1)
+    # the two workers did see different data: their env / numpy RNG streams differ (seed + rank)
+    ck = _train_load(run / "checkpoint.pt")
+    states = ck["rng"]["workers"]
+    assert len(states) == 2 and states[0]["numpy_generator"] != states[1]["numpy_generator"]
+    # the saved checkpoint is the agent of the last epoch, loadable with weights_only=True
+    assert ck["format"] == "ddpg-her-v1" and ck["epoch"] == 1 and ck["env_id"] == "TrainPoint-v0"
+    assert ck["dims"] == {"obs": 4, "goal": 2, "action": 2} and ck["max_action"] == 1.0
+    _train_assert_same_agent(ck, w0)
+    assert {"actor_optim", "critic_optim", "o_norm", "g_norm"} <= set(ck)
+    # 2 epochs x 3 cycles x 4 updates Adam steps were taken (optimizer state is in the checkpoint)
+    assert all(int(s["step"]) == 2 * 3 * 4 for s in ck["actor_optim"]["state"].values())
+    # normalizer counts: 1 + per-epoch (3 cycles + 1 test) x T sampled transitions, on every dim
+    np.testing.assert_allclose(np.asarray(ck["o_norm"]["count"]), 1 + 2 * 4 * _TRAIN_T)
+    rows = _train_progress(run)
+    assert [int(x["epoch"]) for x in rows] == [0, 1]
+    per_epoch = (3 * 2 + 1) * _TRAIN_T * 2  # (cycles x rollouts + test) x T x workers
+    assert [int(x["env_steps"]) for x in rows] == [per_epoch, 2 * per_epoch]
+    for k in ("wall_time", "success_rate", "test_score", "actor_loss", "critic_loss", "q_mean"):
+        assert np.isfinite(float(rows[-1][k])), k
+    assert 0.0 <= float(rows[-1]["success_rate"]) <= 1.0
+    assert (run / "best.pt").exists()
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["workers"] == 2 and cfg["epochs"] == 2 and cfg["env_id"] == "TrainPoint-v0"
+
+
+def test_train_torchrun_grads_sync_identical(tmp_path):
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--epochs", "1", "--name", "tr", "--sync", "grads",
+                   "--save-worker-states", launcher=launcher)
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "tr"
+    _train_assert_same_agent(_train_load(run / "worker0.pt"), _train_load(run / "worker1.pt"))
+    rows = _train_progress(run)
+    assert int(rows[0]["env_steps"]) == (3 * 2 + 1) * _TRAIN_T * 2
+
+
+def test_train_resume_continues(tmp_path):
+    # first part from python (train.main with a Config), the continuation from the command line
+    cfg = train.Config(env_id="TrainPoint-v0", env_module=__name__, cycles=3, batches=4, rollouts=2,
+                       test_rollouts=1, batch_size=32, buffer_size=5000, workers=1, epochs=1,
+                       name="res", run_dir=str(tmp_path), tensorboard=False)
+    assert train.main(cfg) == 0
+    run = tmp_path / "res"
+    first = _train_load(run / "checkpoint.pt")
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "3")
+    assert r.returncode == 0, r.stderr
+    ck = _train_load(run / "checkpoint.pt")
+    assert ck["epoch"] == 2
+    rows = _train_progress(run)
+    assert [int(x["epoch"]) for x in rows] == [0, 1, 2]
+    assert [int(x["env_steps"]) for x in rows] == [70, 140, 210]
+    # Adam continued from the saved state: 3 epochs x 3 cycles x 4 updates in total
+    assert all(int(s["step"]) == 3 * 3 * 4 for s in ck["actor_optim"]["state"].values())
+    assert float(np.asarray(ck["o_norm"]["count"])[0]) == 1 + 3 * 4 * _TRAIN_T
+    assert not torch.equal(ck["actor"]["net.0.weight"], first["actor"]["net.0.weight"])
+    assert json.loads((run / "config.json").read_text())["epochs"] == 3
+
+
+def test_train_worker_raising_stops_run(tmp_path):
+    args = [a if a != "TrainPoint-v0" else "TrainPointRaise-v0" for a in _TRAIN_TINY]
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "boom", timeout=90)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert "worker 1 failed" in last and "TrainPoint boom" in last, r.stderr
+    # the failure came after epoch 0 (70 steps per worker and epoch): its checkpoint is intact
+    ck = _train_load(tmp_path / "boom" / "checkpoint.pt")
+    assert ck["epoch"] == 0
+
+
+def test_train_worker_dying_stops_run(tmp_path):
+    args = [a if a != "TrainPoint-v0" else "TrainPointDie-v0" for a in _TRAIN_TINY]
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "die", timeout=90)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert "worker 1 died (signal SIGKILL)" in last, r.stderr
+
+
+def test_train_hanging_worker_is_named_after_timeout(tmp_path):
+    args = [a if a != "TrainPoint-v0" else "TrainPointHang-v0" for a in _TRAIN_TINY]
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "hang",
+                   "--timeout", "5", timeout=90)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert "worker 1 stopped responding" in last, r.stderr
+
+
+def test_train_nan_loss_stops_run(tmp_path):
+    args = [a if a != "TrainPoint-v0" else "TrainPointNaN-v0" for a in _TRAIN_TINY]
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "5", "--name", "nan", timeout=90)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert "critic_loss became nan" in last and "worker" in last, r.stderr
+    assert not (tmp_path / "nan" / "checkpoint.pt").exists()
+
+
+def test_train_bad_flag_exits_2_without_traceback(tmp_path):
+    r = _train_run(tmp_path, "--epochs", "abc", timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("train.py: error:") and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune"])
+def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    folder = tmp_path / "badrun"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"epochs": 1}))
+    (folder / "checkpoint.pt").write_bytes(b"\x80\x04garbage")
+    args = {"flag": ["--no-such-flag"], "init_from": ["--init-from", str(bad)],
+            "resume": ["--resume", str(folder)], "resume_dir": ["--resume", str(tmp_path / "none")],
+            "teacher": ["--task", "pro", "--kt", "actor", "--teacher", str(bad)],
+            "dr_tune": ["--preset", "dr-tune"]}[kind]
+    try:
+        code = train.main(["--run-dir", str(tmp_path), *args])
+    except SystemExit as e:  # argparse's own errors exit from inside parse_args
+        code = e.code
+    assert code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("train.py: error:"), lines
+    assert not any(p.name.startswith("dr-tune") for p in tmp_path.iterdir())  # no run was started
+
+
+def test_train_presets_listed_and_quick_shrinks():
+    cfg = train.parse_config(["--preset", "fig2-v", "--quick"])
+    assert cfg.reward == "dis" and cfg.future_p == 0.0 and cfg.epochs == train.QUICK["epochs"]
+    assert train.parse_config(["--preset", "fig2-vi"]).reward == "sparse"
+    assert train.parse_config(["--preset", "fig2-vi"]).future_p == 0.0
+    assert train.parse_config(["--preset", "fig2-ii"]).future_p == 0.8
+    cfg = train.parse_config(["--preset", "pro-scratch", "--epochs", "7"])
+    assert (cfg.task, cfg.kt, cfg.epochs) == ("pro", "scratch", 7)
+    assert train.Config().workers == os.cpu_count()
+    r = subprocess.run([sys.executable, str(_TRAIN_ROOT / "train.py"), "--help"], capture_output=True,
+                       text=True, cwd=_TRAIN_ROOT, check=False)
+    assert r.returncode == 0
+    for name in train.PRESETS:
+        assert name in r.stdout
+
+
+def test_train_real_envs_position_then_pro_collect(tmp_path):
+    small = ["--workers", "1", "--epochs", "1", "--cycles", "1", "--rollouts", "1", "--batches", "2",
+             "--test-rollouts", "1", "--batch-size", "32", "--buffer-size", "10000"]
+    r = _train_run(tmp_path, *small, "--name", "pos", timeout=300)
+    assert r.returncode == 0, r.stderr
+    ck = _train_load(tmp_path / "pos" / "checkpoint.pt")
+    assert ck["task"] == "position" and ck["dims"] == {"obs": 41, "goal": 3, "action": 9}
+    assert abs(ck["max_action"] - 0.397) < 1e-6
+    row = _train_progress(tmp_path / "pos")[0]
+    assert int(row["env_steps"]) == 2 * 90
+    assert float(row["test_score"]) < 0  # rrc_score sums are negative costs
+    # the position checkpoint teaches a Pro student (kt.py COLLECT: the teacher drives episodes)
+    r = _train_run(tmp_path, "--preset", "pro-collect", "--teacher", str(tmp_path / "pos" / "best.pt"),
+                   *small, "--name", "pro", timeout=300)
+    assert r.returncode == 0, r.stderr
+    ck = _train_load(tmp_path / "pro" / "checkpoint.pt")
+    assert ck["task"] == "pro" and ck["dims"]["goal"] == 7
+    row = _train_progress(tmp_path / "pro")[0]
+    for k in ("pos_success", "ori_success", "success", "pos_error", "ori_error", "teacher_share"):
+        assert k in row and np.isfinite(float(row[k])), k
+    assert float(row["success"]) <= min(float(row["pos_success"]), float(row["ori_success"]))
+    assert 0.0 <= float(row["ori_error"]) <= np.pi
+    assert float(row["teacher_share"]) in (0.0, 1.0)  # one exploration episode
+    # DECISIONS.md: KT runs start with noise_eps 0.3 / random_eps 0.4 at epoch 0
+    assert (float(row["noise_eps"]), float(row["random_eps"])) == (0.3, 0.4)
+    # a Pro checkpoint cannot be a teacher (kt.py refuses it): exit 2 with one sentence
+    r = _train_run(tmp_path, "--preset", "pro-actor", "--teacher", str(tmp_path / "pro" / "best.pt"),
+                   timeout=60)
+    assert r.returncode == 2 and "position-task teacher" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+# ================================================================================================
+# kt.py: knowledge transfer (issue 4)
+# ================================================================================================
+_KT_ROOT = Path(__file__).resolve().parent
+
+
+def _kt_teacher_ckpt(seed=0, task="position", obs=41, goal=3, act=9):
+    """A random (untrained) teacher checkpoint with non-trivial normalizer statistics."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    agent = ddpg.DDPG(obs, goal, act, 0.397, ddpg.DDPGConfig(), reward_bounds=(-2.35, 0.0))
+    agent.o_norm.update(rng.normal(0.3, 2.0, (700, obs)) * rng.uniform(0.01, 3.0, obs))
+    agent.o_norm.recompute_stats()
+    agent.g_norm.update(rng.normal(0.05, 0.08, (700, goal)))
+    agent.g_norm.recompute_stats()
+    return ddpg.build_checkpoint(agent, task=task, epoch=7)
+
+
+def _kt_save(ckpt, tmp_path, name="teacher.pt"):
+    path = tmp_path / name
+    ddpg.save_checkpoint(path, ckpt)
+    return str(path)
+
+
+def _kt_student(seed=1):
+    torch.manual_seed(seed)
+    return ddpg.DDPG(41, 7, 9, 0.397, ddpg.DDPGConfig(), reward_bounds=(-3.35, 0.0))
+
+
+def _kt_states(n=300, seed=2):
+    """Random Pro states plus a few real Pro-env states (obs [N, 41], g [N, 7])."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(0.0, 3.0, (n, 41))
+    q = rng.standard_normal((n, 4))
+    g = np.concatenate([rng.normal(0.0, 0.1, (n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True)], 1)
+    e = env.make("pro")
+    o, _ = e.reset(seed=seed)
+    env_obs, env_g = [], []
+    for _ in range(8):
+        env_obs.append(o["observation"])
+        env_g.append(o["desired_goal"])
+        o, *_ = e.step(e.action_space.sample())
+    e.close()
+    return np.concatenate([obs, env_obs]), np.concatenate([g, env_g])
+
+
+def _kt_norm_np(state, x):
+    """Independent normalizer: mean = sum / count, std = sqrt(max(eps^2, sumsq / count - mean^2))."""
+    s, ss, c = (np.asarray(state[k], dtype=np.float64) for k in ("sum", "sumsq", "count"))
+    mean = s / c
+    std = np.sqrt(np.maximum(0.01 ** 2, ss / c - mean ** 2))
+    return np.clip((np.clip(x, -200, 200) - mean) / std, -5, 5)
+
+
+def _kt_mlp_np(state, x):
+    """Forward of a 3 x 256 ReLU MLP from its state dict, in float64."""
+    for i in (0, 2, 4, 6):
+        w = np.asarray(state[f"net.{i}.weight"], dtype=np.float64)
+        b = np.asarray(state[f"net.{i}.bias"], dtype=np.float64)
+        x = x @ w.T + b
+        if i < 6:
+            x = np.maximum(x, 0.0)
+    return x
+
+
+def _kt_teacher_actor_np(ckpt, obs, g3):
+    x = np.concatenate([_kt_norm_np(ckpt["o_norm"], obs), _kt_norm_np(ckpt["g_norm"], g3)], 1)
+    return 0.397 * np.tanh(_kt_mlp_np(ckpt["actor"], x))
+
+
+def _kt_teacher_critic_np(ckpt, obs, g3, a):
+    x = np.concatenate([_kt_norm_np(ckpt["o_norm"], obs), _kt_norm_np(ckpt["g_norm"], g3), a / 0.397], 1)
+    return _kt_mlp_np(ckpt["critic"], x)
+
+
+def _kt_student_q(agent, obs, g, a):
+    with torch.no_grad():
+        return agent.critic(agent._inputs(obs.astype(np.float32), g.astype(np.float32)),
+                            torch.as_tensor(a, dtype=torch.float32)).numpy()
+
+
+def test_kt_widen_first_layer_zero_columns_keep_output():
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(6, 4)
+    wide = kt.widen_first_layer(lin.state_dict(), 3, 2)
+    w = wide["weight"]
+    assert w.shape == (4, 8)
+    assert torch.equal(w[:, 3:5], torch.zeros(4, 2))
+    assert torch.equal(w[:, :3], lin.weight.data[:, :3]) and torch.equal(w[:, 5:], lin.weight.data[:, 3:])
+    x = torch.randn(10, 6)
+    x_wide = torch.cat([x[:, :3], 100 * torch.randn(10, 2), x[:, 3:]], 1)
+    out = x_wide @ w.T + wide["bias"]
+    assert torch.allclose(out, lin(x), atol=1e-5)
+
+
+def test_kt_actor_critic_student_starts_as_teacher(tmp_path):
+    ckpt = _kt_teacher_ckpt(0)
+    path = _kt_save(ckpt, tmp_path)
+    agent = _kt_student()
+    assert kt.build_student("actor-critic", path, agent) is None
+    obs, g = _kt_states()
+    a_student = agent.act(obs, g)
+    # same function as the teacher's own Policy on (o, g_xyz): exactly equal
+    a_policy = ddpg.Policy.from_checkpoint(path).act(obs, g[:, :3])
+    assert np.array_equal(a_student, a_policy)
+    # and equal to an independent float64 forward of the teacher's weights and statistics
+    oracle = _kt_teacher_actor_np(ckpt, obs, g[:, :3])
+    assert np.max(np.abs(a_student - oracle)) < 1e-5
+    # changing only the quaternion of the goal leaves the action unchanged
+    g_rot = g.copy()
+    g_rot[:, 3:] = np.roll(g[:, 3:], 1, axis=0)
+    assert np.array_equal(agent.act(obs, g_rot), a_student)
+    # critic: Q_student(o, g, a) = Q_teacher(o, g_xyz, a)
+    a = np.random.default_rng(3).uniform(-0.397, 0.397, (len(obs), 9))
+    q = _kt_student_q(agent, obs, g, a)
+    q_oracle = _kt_teacher_critic_np(ckpt, obs, g[:, :3], a)
+    assert np.max(np.abs(q - q_oracle)) < 1e-4 * max(1.0, np.abs(q_oracle).max())
+    # targets are copies; optimizers fresh and bound to the student's own parameters
+    for net, tgt in ((agent.actor, agent.actor_target), (agent.critic, agent.critic_target)):
+        for k, v in net.state_dict().items():
+            assert torch.equal(v, tgt.state_dict()[k])
+    assert agent.actor_optim.param_groups[0]["params"][0] is agent.actor.net[0].weight
+    assert agent.actor_optim.state_dict()["state"] == {}
+    # full normalizer state carried for shared inputs; quaternion dims fresh
+    assert np.array_equal(agent.o_norm.total_count, ckpt["o_norm"]["count"])
+    assert np.array_equal(agent.o_norm.total_sum, ckpt["o_norm"]["sum"])
+    assert np.array_equal(agent.g_norm.total_sumsq[:3], ckpt["g_norm"]["sumsq"])
+    assert np.array_equal(agent.g_norm.total_count, np.r_[ckpt["g_norm"]["count"], [1, 1, 1, 1]])
+    assert np.array_equal(agent.g_norm.total_sum[3:], np.zeros(4)) and np.array_equal(agent.g_norm.mean[3:], np.zeros(4))
+    assert all(kt.network_origin(agent, ckpt).values())
+
+
+def test_kt_actor_mode_keeps_fresh_critic(tmp_path):
+    ckpt = _kt_teacher_ckpt(0)
+    agent = _kt_student()
+    fresh_critic = {k: v.clone() for k, v in agent.critic.state_dict().items()}
+    kt.build_student("actor", _kt_save(ckpt, tmp_path), agent)
+    obs, g = _kt_states(100)
+    assert np.max(np.abs(agent.act(obs, g) - _kt_teacher_actor_np(ckpt, obs, g[:, :3]))) < 1e-5
+    for k, v in agent.critic.state_dict().items():
+        assert torch.equal(v, fresh_critic[k]) and torch.equal(v, agent.critic_target.state_dict()[k])
+    a = np.random.default_rng(4).uniform(-0.397, 0.397, (len(obs), 9))
+    q = _kt_student_q(agent, obs, g, a)
+    assert np.max(np.abs(q - _kt_teacher_critic_np(ckpt, obs, g[:, :3], a))) > 1e-3
+    origin = kt.network_origin(agent, ckpt)
+    assert origin["actor"] and origin["actor_target"] and origin["o_norm"] and origin["g_norm"]
+    assert not origin["critic"] and not origin["critic_target"]
+
+
+def test_kt_collect_teacher_drives_with_g_xyz_and_student_stays_fresh(tmp_path):
+    ckpt = _kt_teacher_ckpt(0)
+    agent = _kt_student()
+    before = ddpg.parameters_fingerprint(agent)
+    teacher = kt.build_student("collect", _kt_save(ckpt, tmp_path), agent)
+    assert np.array_equal(ddpg.parameters_fingerprint(agent), before)
+    assert np.array_equal(agent.o_norm.total_count, np.ones(41)) and np.array_equal(agent.g_norm.mean, np.zeros(7))
+    obs, g = _kt_states(100)
+    oracle = _kt_teacher_actor_np(ckpt, obs, g[:, :3])
+    assert np.max(np.abs(teacher.act(obs, g) - oracle)) < 1e-5
+    assert np.max(np.abs(teacher({"observation": obs[0], "desired_goal": g[0]}) - oracle[0])) < 1e-5
+    rng = np.random.default_rng(5)
+    assert np.array_equal(teacher.act(obs, g, explore=True, noise_eps=0.0, random_eps=0.0, rng=rng),
+                          teacher.act(obs, g))
+    a = teacher.act(obs, g, explore=True, noise_eps=0.3, random_eps=0.0, rng=rng)
+    assert np.all(np.abs(a) <= 0.397) and 0.05 < np.std(a - oracle) < 0.15  # 0.3 * 0.397 = 0.119, clipped
+    a = teacher.act(obs, g, explore=True, noise_eps=0.0, random_eps=1.0, rng=rng)
+    assert np.all(np.abs(a) <= 0.397) and abs(np.var(a) - 0.397 ** 2 / 3) < 0.01  # U(-m, m) variance
+    # the teacher never learns: its normalizer is its own and fixed
+    assert teacher.policy.g_norm.size == 3
+
+
+def test_kt_scratch_shares_nothing(tmp_path):
+    ckpt = _kt_teacher_ckpt(0)
+    agent = _kt_student()
+    assert kt.build_student("scratch", _kt_save(ckpt, tmp_path), agent) is None
+    assert kt.build_student("scratch", None, agent) is None
+    wide = {**kt.widen_network(ckpt["actor"], 44, 4), **{"c" + k: v for k, v in
+                                                         kt.widen_network(ckpt["critic"], 44, 4).items()}}
+    teacher_tensors = list(wide.values())
+    for net in (agent.actor, agent.critic, agent.actor_target, agent.critic_target):
+        for v in net.state_dict().values():
+            assert not any(v.shape == t.shape and torch.equal(v, t) for t in teacher_tensors)
+    assert np.array_equal(agent.o_norm.total_count, np.ones(41))
+    assert not any(kt.network_origin(agent, ckpt).values())
+
+
+def _kt_p_ref(e):
+    """COLLECT teacher probability of FACTS.md 6.2, written out."""
+    if e < 50:
+        return 0.9
+    if e < 100:
+        return 0.9 - (e - 50) * 0.8 / 50
+    if e < 200:
+        return 0.1
+    return 0.0
+
+
+def test_kt_teacher_probability_follows_reference_schedule():
+    epochs = np.arange(0, 501)
+    assert np.allclose(kt.teacher_probability(epochs), [_kt_p_ref(e) for e in epochs], atol=1e-12)
+    assert kt.teacher_probability(99) == pytest.approx(0.116)
+    assert kt.teacher_probability(75) == pytest.approx(0.5)
+    assert kt.teacher_probability(200) == 0.0
+
+
+def test_kt_teacher_episode_share_matches_schedule():
+    rng = np.random.default_rng(6)
+    n = 600
+    for epoch in (0, 60, 75, 99, 150, 300):
+        p = _kt_p_ref(epoch)
+        teacher, det = kt.teacher_episodes(epoch, n, rng)
+        assert teacher.shape == (n,) and teacher.dtype == bool and np.all(teacher[det])
+        sigma = np.sqrt(p * (1 - p) / n)
+        assert abs(teacher.mean() - p) <= 4 * sigma + 1e-12
+    teacher, det = kt.teacher_episodes(0, 8000, rng)  # 5% of teacher episodes are deterministic
+    share = det.sum() / teacher.sum()
+    assert abs(share - 0.05) < 4 * np.sqrt(0.05 * 0.95 / teacher.sum())
+
+
+def test_kt_exploration_noise_decays_over_50_epochs_in_every_mode():
+    for mode in kt.MODES:
+        cfg = SimpleNamespace(noise_eps=0.2, random_eps=0.3, kt=mode)
+        assert kt.exploration_noise(0, cfg) == pytest.approx((0.3, 0.4))
+        assert kt.exploration_noise(25, cfg) == pytest.approx((0.25, 0.35))
+        assert kt.exploration_noise(10, cfg) == pytest.approx((0.3 - 0.1 * 10 / 50, 0.4 - 0.1 * 10 / 50))
+        assert kt.exploration_noise(50, cfg) == pytest.approx((0.2, 0.3))
+        assert kt.exploration_noise(400, cfg) == pytest.approx((0.2, 0.3))
+    cfg = SimpleNamespace(noise_eps=0.15, random_eps=0.3, kt="actor")
+    assert kt.exploration_noise(25, cfg) == pytest.approx((0.225, 0.35))
+    assert kt.exploration_noise(5, SimpleNamespace(noise_eps=0.2, random_eps=0.3, kt=None)) == (0.2, 0.3)
+    off = SimpleNamespace(noise_eps=0.2, random_eps=0.3, kt="collect", kt_early_noise=False)
+    assert kt.exploration_noise(0, off) == (0.2, 0.3)
+
+
+def test_kt_discard_normalizer_is_reference_behaviour(tmp_path):
+    ckpt = _kt_teacher_ckpt(0)
+    agent = _kt_student()
+    kt.build_student("actor-critic", ckpt, agent, kt.KTSettings(carry_normalizer=False))
+    obs, g = _kt_states(50)
+    assert np.max(np.abs(agent.act(obs, g) - _kt_teacher_actor_np(ckpt, obs, g[:, :3]))) < 1e-5
+    assert np.array_equal(agent.o_norm.total_count, np.ones(41))  # sums not carried
+    data = np.random.default_rng(7).normal(1.0, 0.5, (90, 41))
+    agent.o_norm.update(data)
+    agent.o_norm.recompute_stats()
+    assert np.allclose(agent.o_norm.mean, data.sum(0) / (1 + 90))  # the student's data replaces them
+
+
+def _kt_refusal(ckpt, tmp_path, capsys, *words):
+    path = _kt_save(ckpt, tmp_path, "bad.pt")
+    with pytest.raises(kt.KTError) as e:
+        kt.build_student("actor-critic", path, _kt_student())
+    msg = str(e.value)
+    assert msg.endswith(".") and "\n" not in msg and msg.count(". ") == 0
+    for w in words:
+        assert w in msg
+    with pytest.raises(SystemExit) as ex:  # CLI: exit 2 with the same sentence
+        kt.main([path, "--source", "random"])
+    assert ex.value.code == 2 and msg in capsys.readouterr().err
+    return path
+
+
+def test_kt_refuses_mismatched_or_wrong_task_teacher(tmp_path, capsys):
+    path = _kt_refusal(_kt_teacher_ckpt(0, task="pro", goal=7), tmp_path, capsys, "'pro'", "position")
+    r = subprocess.run([sys.executable, "kt.py", path], check=False, cwd=_KT_ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "'pro'" in r.stderr
+    _kt_refusal(_kt_teacher_ckpt(0, task=None), tmp_path, capsys, "None", "position")
+    _kt_refusal(_kt_teacher_ckpt(0, obs=45), tmp_path, capsys, "observation", "45", "41")
+    _kt_refusal(_kt_teacher_ckpt(0, act=8), tmp_path, capsys, "action", "8", "9")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(kt.KTError):
+        kt.load_teacher(str(tmp_path / "junk.pt"))
+    with pytest.raises(kt.KTError):
+        kt.build_student("teacher-forcing", None, _kt_student())
+    with pytest.raises(kt.KTError):
+        kt.build_student("actor", None, _kt_student())
+    with pytest.raises(kt.KTError):  # the student must be a Pro-task (7-D goal) agent
+        kt.build_student("actor", _kt_teacher_ckpt(0), ddpg.DDPG(41, 3, 9, 0.397))
+
+
+def test_kt_cli_reports_zero_difference_for_transfer_modes(tmp_path):
+    path = _kt_save(_kt_teacher_ckpt(0), tmp_path)
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert kt.main([path, "--source", "random", "--states", "1000"]) == 0
+    lines = {ln.split()[0]: ln for ln in out.getvalue().splitlines() if ln.split()[0] in kt.MODES}
+    assert set(lines) == set(kt.MODES)
+    diff = {m: float(ln.split("=")[1].split()[0]) for m, ln in lines.items()}
+    assert diff["actor-critic"] == 0.0 and diff["actor"] == 0.0
+    assert diff["collect"] > 0 and diff["scratch"] > 0
+    assert "critic=teacher" in lines["actor-critic"] and "critic=fresh" in lines["actor"]
+    assert "actor=fresh" in lines["collect"] and "driver=teacher" in lines["collect"]
+
+
+# ================================================================================================
+# evaluate.py: RRC 2021 evaluation, tables, figures (issue 5)
+# ================================================================================================
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from trifinger_simulation import TriFingerPlatform
+    from trifinger_simulation.tasks import move_cube
+    from trifinger_simulation.tasks import move_cube_on_trajectory as mcot
+
+_EVAL_ROOT = Path(evaluate.__file__).resolve().parent
+
+
+def _evaluate_official_score(trajectory, actions):
+    """Oracle: the official TriFingerPlatform (camera_delay_steps=0, as RRC 2021) driven by the same
+    torques, one zero-torque step at reset (t = 0, not scored, as the reference env), then
+    score = -sum over every 1 kHz step t of move_cube_on_trajectory.evaluate_state(trajectory, t,
+    camera pose at t)."""
+    platform = TriFingerPlatform(initial_object_pose=move_cube.Pose(position=mcot.INITIAL_CUBE_POSITION),
+                                 camera_delay_steps=0)
+    platform.append_desired_action(platform.Action(torque=np.zeros(9, dtype=np.float32)))
+    traj = [(t, np.asarray(g).tolist()) for t, g in trajectory]
+    score = 0.0
+    for a in actions:
+        for _ in range(50):
+            t = platform.append_desired_action(platform.Action(torque=a))
+            pose = platform.get_camera_observation(t).filtered_object_pose.position
+            score -= mcot.evaluate_state(traj, t, pose)
+    del platform
+    return score
+
+
+def _evaluate_scripted_policy(actions):
+    it = iter(actions)
+    return lambda obs: next(it)
+
+
+def test_evaluate_score_of_scripted_episode_equals_official_evaluate_state():
+    rng = np.random.default_rng(3)
+    n = 160  # agent steps = 8000 simulator steps, 80 camera frames, two goal switches
+    actions = rng.uniform(-0.397, 0.397, (n, 9)).astype(np.float32)
+    goals = [env.sample_goal("position", rng) for _ in range(3)]
+    trajectory = [(0, goals[0]), (3000, goals[1]), (5000, goals[2])]
+    res = evaluate.run_episode(_evaluate_scripted_policy(actions), trajectory, "position", agent_steps=n,
+                               env_kwargs={"reset_mode": "exact"})
+    oracle = _evaluate_official_score(trajectory, actions)
+    assert res["steps"] == n
+    assert res["score"] == pytest.approx(oracle, rel=1e-9, abs=1e-9)
+    # the cube was actually moved, so the check is not only of a resting cube
+    res0 = evaluate.run_episode(lambda obs: np.zeros(9, np.float32), trajectory, "position", agent_steps=n)
+    assert abs(res0["score"] - res["score"]) > 1e-3
+
+
+def test_evaluate_pure_cost_on_full_schedule_equals_official():
+    rng = np.random.default_rng(0)
+    traj = env.sample_rrc_trajectory("position", rng)
+    n = mcot.EPISODE_LENGTH
+    t = np.arange(n)
+    # sample-and-hold poses at 10 fps, a random walk inside the arena
+    frames = np.cumsum(rng.normal(0, 0.003, (n // 100, 3)), axis=0) + [0, 0, 0.05]
+    poses = np.repeat(frames, 100, axis=0)
+    ours = evaluate.rrc_cost(traj, t, poses).sum()
+    official_traj = [(ti, g.tolist()) for ti, g in traj]
+    official = sum(mcot.evaluate_state(official_traj, int(ti), poses[ti]) for ti in range(n))
+    assert ours == pytest.approx(official, rel=1e-12)
+    # and the env's own per-step cost function agrees on a subset
+    idx = rng.integers(0, n, 500)
+    goals = np.array([mcot.get_active_goal(official_traj, int(i)) for i in idx])
+    assert np.allclose(env.rrc_position_cost(goals, poses[idx]), evaluate.rrc_cost(traj, idx, poses[idx]))
+
+
+def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
+    traj = evaluate.trajectories_for("position", 1, 11)[0]
+    assert [t for t, _ in traj] == [0] + list(range(30000, 120000, 10000))
+    official_traj = [(ti, g.tolist()) for ti, g in traj]
+    t = np.arange(mcot.EPISODE_LENGTH + 1)
+    idx = evaluate.active_goal_index(traj, t)
+    changes = t[1:][np.diff(idx) != 0]
+    assert changes.tolist() == list(range(30000, 120000, 10000))
+    for b in changes:
+        for tt in (b - 1, b, b + 1):
+            assert np.array_equal(traj[idx[tt]][1], official_traj[idx[tt]][1])
+            assert official_traj[idx[tt]][1] == mcot.get_active_goal(official_traj, int(tt))
+    # in the env: the goal the policy sees switches at agent step 600 (t = 30000), not before
+    seen = []
+    evaluate.run_episode(lambda obs: seen.append(obs["desired_goal"].copy()) or np.zeros(9, np.float32),
+                         traj, "position", agent_steps=602)
+    seen = np.array(seen)  # seen[k] = goal for the action at t = 50 k
+    assert np.all(seen[:600] == traj[0][1]) and np.all(seen[600:] == traj[1][1])
+
+
+def test_evaluate_same_seed_same_trajectories():
+    a = evaluate.trajectories_for("pro", 3, 5)
+    b = evaluate.trajectories_for("pro", 4, 5)
+    c = evaluate.trajectories_for("pro", 3, 6)
+    for x, y in zip(a, b):
+        assert all(tx == ty and np.array_equal(gx, gy) for (tx, gx), (ty, gy) in zip(x, y))
+    assert not np.array_equal(a[0][0][1], c[0][0][1])
+    assert not np.array_equal(a[0][0][1], a[1][0][1])
+    assert all(g.shape == (7,) and abs(np.linalg.norm(g[3:]) - 1) < 1e-9 for _, g in a[0])
+    # two parallel evaluations of the same baseline: identical trajectories and scores
+    s = evaluate.EvalSettings(episodes=2, seed=4, agent_steps=12, workers=2)
+    r1 = evaluate.evaluate(("random",), "position", s, progress=False)
+    r2 = evaluate.evaluate(("random",), "position", s, progress=False)
+    assert [r["score"] for r in r1] == [r["score"] for r in r2]
+    assert [r["trajectory"] for r in r1] == [r["trajectory"] for r in r2]
+    assert r1[0]["trajectory"] != r1[1]["trajectory"]
+
+
+def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():
+    h = evaluate.StuckHeuristic()
+    pattern = []
+    for _ in range(130):
+        pattern.append(h.take_random())
+        h.update(0.05)  # always more than 4 cm off in xy
+    first = pattern.index(True)
+    assert first == 50 and pattern[50:57] == [True] * 7 and pattern[57] is False
+    assert pattern[57:106] == [False] * 49 and pattern[106:113] == [True] * 7
+    h = evaluate.StuckHeuristic()
+    for _ in range(49):
+        h.update(0.05)
+    h.update(0.03)  # within 4 cm: the count restarts
+    assert not h.take_random()
+
+
+def _evaluate_write_ckpt(path, task):
+    agent = ddpg.DDPG(41, 3 if task == "position" else 7, 9, 0.397)
+    ddpg.save_checkpoint(str(path), ddpg.build_checkpoint(agent, task=task))
+
+
+def _evaluate_fake_run(runs, name, scores, epochs=3, task="position", extra=None, config=None):
+    folder = runs / name
+    folder.mkdir(parents=True)
+    ck = folder / "checkpoint.pt"
+    ck.write_bytes(b"not used: the cached evaluation below matches this file's stamp")
+    stamp = [ck.stat().st_mtime_ns, ck.stat().st_size]
+    eps = [{"index": i, "score": s, **(extra or {})} for i, s in enumerate(scores)]
+    (folder / f"eval-sim-{task}-seed0-n15-k2400.json").write_text(json.dumps({"checkpoint_stamp": stamp,
+                                                                               "episodes": eps}))
+    (folder / "config.json").write_text(json.dumps({"epochs": epochs, **(config or {})}))
+    with open(folder / "progress.csv", "w") as f:
+        f.write("epoch,env_steps,wall_time,success_rate,test_score\n")
+        f.writelines(f"{e},{(e + 1) * 1000},1.0,{0.1 * (e + 1)},-100\n" for e in range(epochs))
+
+
+def test_evaluate_table_and_figure_on_fake_runs(tmp_path):
+    runs = tmp_path / "runs"
+    _evaluate_fake_run(runs, "position-s0", [-5000.0, -6000.0])
+    _evaluate_fake_run(runs, "position-s123", [-7000.0])
+    t = evaluate.Tables(runs, progress=False)
+    out = evaluate.table2(t).splitlines()
+    assert out[0].startswith("Table 2")
+    assert "Seed 0" in out[1] and "Seed 123" in out[1] and "Average over seeds" in out[1]
+    reward = next(line for line in out if line.startswith("Reward"))
+    blocks = reward.split("|")
+    assert "-5,447" in blocks[0] and "-5,500" in blocks[0]  # paper Sim and our mean, seed 0
+    assert "-6,376" in blocks[1] and "-7,000" in blocks[1]
+    assert "-7,277" in blocks[2] and blocks[2].split()[-1] == "-"  # seed 200 missing
+    assert "-6,367 +- 920" in blocks[3] and blocks[3].split()[-1] == "-"  # no average without all seeds
+    cmds = [line.strip() for line in out if line.strip().startswith("python train.py")]
+    assert cmds == ["python train.py --preset position --seed 200 --run-dir " + str(runs) + " --name position-s200"]
+    # figure 2 from the fake progress.csv files
+    t = evaluate.Tables(runs, progress=False)
+    text = evaluate.figure(t, "2", tmp_path / "fig")
+    assert (tmp_path / "fig" / "figure2.png").stat().st_size > 1000
+    line = next(x for x in text.splitlines() if x.strip().startswith("(i)"))
+    assert "final 0.300 at 3,000" in line
+    assert any("--preset fig2-vi --seed 0" in x for x in text.splitlines())
+
+
+def test_evaluate_bad_checkpoint_exits_2_with_one_sentence(tmp_path):
+    r = subprocess.run([sys.executable, str(_EVAL_ROOT / "evaluate.py"), str(tmp_path / "missing.pt")],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=120, check=False)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "missing.pt" in err[0] and err[0].endswith(".")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00garbage")
+    assert evaluate.main([str(junk)]) == 2
+    pos = tmp_path / "position.pt"
+    _evaluate_write_ckpt(pos, "position")
+    with pytest.raises(evaluate.UsageError, match=r"position-task policy but the pro task"):
+        evaluate.check_checkpoint(pos, "pro")
+    assert evaluate.main([str(pos), "--task", "pro"]) == 2
+    pro = tmp_path / "pro.pt"
+    _evaluate_write_ckpt(pro, "pro")
+    assert evaluate.main([str(pro), "--task", "position"]) == 2
+    # the same position checkpoint runs on its own task, and on Pro only as an xyz-only teacher
+    assert evaluate.check_checkpoint(pos)[1] == "position"
+    assert evaluate.main([str(pos), "--task", "pro", "--position-goal-only", "--episodes", "1",
+                          "--agent-steps", "3", "--workers", "1"]) == 0
+
+
+def test_evaluate_no_argument_default_writes_a_video(tmp_path, capsys):
+    gif = tmp_path / "clip.gif"
+    assert evaluate.main(["--agent-steps", "6", "--video", str(gif), "--workers", "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("No checkpoint given")
+    assert ("evaluating the shipped policy" in out[0]) == evaluate.PRETRAINED.is_file()
+    assert "1 trajectory" in out[1] and "TRUNCATED" in out[1]
+    assert gif.stat().st_size > 1000
+    assert evaluate.main(["--policy", "zero", "--video", str(tmp_path / "clip.avi")]) == 2
+
+
+def test_evaluate_table4_on_fake_runs(tmp_path):
+    runs = tmp_path / "runs"
+    teacher = runs / "my-teacher"
+    _evaluate_fake_run(runs, "my-teacher", [-1.0], task="pro",
+                       extra={"pos_dev_m": 0.0241, "ori_dev_deg": 126.0, "ori_dev_rad": 2.2, "rrc2020_score": -9.0})
+    for k, preset in enumerate(("pro-actor-critic", "pro-actor", "pro-collect", "pro-scratch")):
+        _evaluate_fake_run(runs, f"{preset}-s123", [-1.0, -2.0], task="pro", config={"teacher": str(teacher / "checkpoint.pt")},
+                           extra={"pos_dev_m": 0.01 * (k + 1), "ori_dev_deg": 70.0 + k, "ori_dev_rad": 1.0 + k,
+                                  "rrc2020_score": -100.0 * k})
+    out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
+    header = out[1].split()
+    assert header == ["ACTOR-CRITIC", "ACTOR", "COLLECT", "SCRATCH", "TEACHER"]
+    rows = {line[:40].strip(): line[40:].split() for line in out[2:7]}
+    assert rows["position dev_dis (m), paper"] == ["0.023", "0.066", "0.031", "0.134", "0.024"]
+    assert rows["position dev_dis (m), ours"] == ["0.010", "0.020", "0.030", "0.040", "0.024"]
+    assert rows["orientation dev_angle (deg), paper"] == ["75.8", "98.6", "84.9", "142.2", "126.2"]
+    assert rows["orientation dev_angle (deg), ours"] == ["70.0", "71.0", "72.0", "73.0", "126.0"]
+    assert "my-teacher" in out[-1] and not any("python train.py" in x for x in out)
+    raw = evaluate.table_raw(evaluate.Tables(runs, progress=False)).splitlines()
+    first = next(line for line in raw if line.startswith("1 ") and "/" in line).split()
+    assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
+                     "0.0300/3.0000", "0.1654/2.5957", "0.0400/4.0000", "0.0215/2.0159", "0.0241/2.2000"]
+    assert any("--preset dr-scratch --seed 0" in x for x in raw)

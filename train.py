@@ -1,0 +1,877 @@
+"""Train DDPG + HER on the TriFingerPro cube tasks with N workers that average their weights.
+
+Paper sections "Learning algorithm" and "Train, test, and evaluate"; FACTS.md 4.7-4.10, 6.2, 8.1;
+DECISIONS.md. One worker = one process with its own env, replay buffer and RNG (seed + rank). The
+workers run the same loop and stay identical: after every minibatch update the parameters (or, with
+`--sync grads`, the gradients) are averaged over all workers with torch.distributed (gloo), and the
+normalizer statistics are merged (ddpg.py does both).
+
+Epoch (FACTS 4.7), per worker:
+
+    for cycle in 1..50:
+        2 exploration episodes (a = pi(s, g) + 0.2 a_max N(0, I), 30 % uniform actions)
+        store them; normalizer update from HER-sampled transitions of these episodes
+        40 x { HER minibatch of 256, rewards (Eq. 3-6) recomputed for the relabelled goals
+               -> critic / actor Adam step -> average weights over workers }
+        soft target update  theta' <- 0.95 theta' + 0.05 theta
+    10 deterministic test episodes, also stored and fed to the normalizer (the paper's 90/10 split)
+    success rate = is_success at the last step of the test episodes, averaged over all workers
+    test score   = mean over test episodes of the summed official RRC cost (info['rrc_score'], Eq. 1)
+
+With the paper's settings a worker collects 9,000 exploration and 900 test steps per epoch; 300
+epochs x 8 workers = 21.6 M steps and 15,000 target updates (FACTS 4.10).
+
+Usage (one machine; train.py spawns the workers itself, default one per CPU core):
+
+    python train.py --preset position                 # the paper's position task, 300 epochs
+    python train.py --preset fig2-iii --quick         # a few minutes on 2 cores
+    python train.py --resume runs/position-s123       # continue a killed run
+    python train.py --preset dr-tune --init-from runs/position-s123/checkpoint.pt
+    python train.py --preset pro-collect --teacher runs/position-s123/best.pt
+    python train.py --env-id FetchReach-v4 --env-module gymnasium_robotics
+    python train.py --benchmark                       # env steps/s for 1 and 2 workers
+
+Several machines (every node runs the same command; --run-dir must be a shared folder, or only node
+0's run dir gets the files):
+
+    torchrun --nnodes 2 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST0:29500 \\
+        train.py --preset position --run-dir /shared/runs --name position-16w
+
+Under torchrun (RANK / WORLD_SIZE set) --workers is ignored: the world is torchrun's.
+"""
+
+import argparse
+import ast
+import csv
+import dataclasses
+import datetime
+import importlib
+import json
+import math
+import os
+import queue
+import random
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+import traceback
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+import ddpg
+import her
+
+
+@dataclass
+class Config:
+    """Settings of one training run (defaults = the paper's position task, FACTS.md 4.3)."""
+
+    preset: str = "position"
+    """named configuration from PRESETS (applied first; explicit flags override it)"""
+    quick: bool = False
+    """shrink the run (QUICK: 2 epochs of 5 cycles) so it finishes in a few minutes on 2 cores"""
+    name: str | None = None
+    """run name: files go to <run-dir>/<name>/ (default: <preset>[-quick]-s<seed>, made unique)"""
+    run_dir: str = "runs"
+    """folder that holds the runs"""
+    seed: int = 123
+    """base seed; worker `rank` uses seed + rank for python, numpy, torch and its env (FACTS 8.1)"""
+    workers: int = os.cpu_count() or 1
+    """number of worker processes on this machine (default: one per CPU core; ignored by torchrun)"""
+    task: str = "position"
+    """cube task: 'position' (Move Cube on Trajectory) or 'pro' (Move Cube on Trajectory Pro)"""
+    reward: str = "paper"
+    """reward variant of Figure 2: 'paper' (r_xy + r_z, HER on xy), 'xyz_z', 'sparse' or 'dis'"""
+    domain_randomization: bool = False
+    """randomize physics and add observation / action noise (paper, "Domain randomization")"""
+    xy_threshold: float = 0.02
+    """r_xy success radius in m (Eq. 3; the reference code used 0.016)"""
+    ori_threshold: float = 0.384
+    """r_ori threshold in rad (Eq. 5, 22 deg; the reference Pro script used 0.5236 = 30 deg)"""
+    reset_mode: str = "inplace"
+    """env reset: 'inplace' (reset body states, fast) or 'exact' (rebuild the world, as the reference)"""
+    env_id: str | None = None
+    """train on this registered gymnasium goal env instead of the cube task"""
+    env_module: str | None = None
+    """python module to import before gymnasium.make(env_id) (e.g. gymnasium_robotics)"""
+    epochs: int = 300
+    """training epochs (paper: 300 position, 500 pro, 100 for DR tuning)"""
+    cycles: int = 50
+    """cycles per epoch; each ends with one soft target update"""
+    rollouts: int = 2
+    """exploration episodes per worker per cycle"""
+    batches: int = 40
+    """minibatch updates per cycle"""
+    test_rollouts: int = 10
+    """deterministic test episodes per worker per epoch (stored in the buffer too)"""
+    batch_size: int = 256
+    """minibatch size (transitions)"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity per worker (transitions)"""
+    future_p: float = 0.8
+    """HER relabel probability, 1 - 1/(1 + replay_k) with replay_k = 4; 0 switches HER off"""
+    gamma: float = 0.98
+    """discount factor"""
+    lr_actor: float = 1e-3
+    """actor Adam learning rate"""
+    lr_critic: float = 1e-3
+    """critic Adam learning rate"""
+    polyak: float = 0.95
+    """target networks: theta' <- polyak theta' + (1 - polyak) theta, once per cycle"""
+    action_l2: float = 1.0
+    """weight of the actor's action penalty mean((a / a_max)^2)"""
+    noise_eps: float = 0.2
+    """exploration Gaussian noise std as a fraction of max_action"""
+    random_eps: float = 0.3
+    """probability of a uniformly random exploration action"""
+    clip_obs: float = 200.0
+    """observations and goals are clipped to +-clip_obs before normalizing"""
+    clip_range: float = 5.0
+    """normalized inputs are clipped to +-clip_range"""
+    sync: str = "params"
+    """worker sync after every update: 'params' (average weights, paper) or 'grads' (average grads)"""
+    init_from: str | None = None
+    """start from this checkpoint's weights, optimizers and normalizers (DR tuning); epochs restart at 0"""
+    resume: str | None = None
+    """continue the run in this folder from its checkpoint.pt (its config.json; given flags override)"""
+    kt: str | None = None
+    """knowledge transfer mode for --task pro: actor-critic, actor, collect or scratch (kt.py)"""
+    teacher: str | None = None
+    """position-task teacher checkpoint for --kt actor-critic / actor / collect"""
+    kt_carry_normalizer: bool = True
+    """KT: carry the teacher's full normalizer state (False = reference: its mean/std for one cycle)"""
+    kt_early_noise: bool = True
+    """KT: "increase action noise early": noise 0.3 / random 0.4 decaying to the base over 50 epochs"""
+    timeout: float = 60.0
+    """seconds a collective may wait for a silent worker before the run is stopped"""
+    tensorboard: bool = True
+    """write TensorBoard event files into the run folder"""
+    save_worker_states: bool = False
+    """(testing) every worker also writes worker<rank>.pt at the end, to check that they agree"""
+    benchmark: bool = False
+    """measure env steps/s (1 and 2 workers) and the learner's share of epoch time, print JSON"""
+
+
+# name -> (description, overrides). The Figure 2 variants follow the paper's caption, (i)-(vi).
+PRESETS = {
+    "position": ("paper defaults, Move Cube on Trajectory (= Figure 2 (i))", {}),
+    "fig2-i": ("Figure 2 (i): r_xy + r_z, HER on xy only (the paper's method)", {"reward": "paper"}),
+    "fig2-ii": ("Figure 2 (ii): r_xy + r_z, HER on x, y and z", {"reward": "xyz_z"}),
+    "fig2-iii": ("Figure 2 (iii): standard sparse xyz reward with HER", {"reward": "sparse"}),
+    "fig2-iv": ("Figure 2 (iv): distance reward r_dis (Eq. 6) with HER", {"reward": "dis"}),
+    "fig2-v": ("Figure 2 (v): distance reward r_dis without HER", {"reward": "dis", "future_p": 0.0}),
+    "fig2-vi": ("Figure 2 (vi): sparse reward without HER", {"reward": "sparse", "future_p": 0.0}),
+    "dr-scratch": ("domain randomization from the start, 300 epochs", {"domain_randomization": True}),
+    "dr-tune": ("DR tuning of a non-DR checkpoint (--init-from CKPT), 100 epochs",
+                {"domain_randomization": True, "epochs": 100}),
+    "pro-actor-critic": ("Pro task, KT actor-critic from --teacher CKPT, 500 epochs",
+                         {"task": "pro", "kt": "actor-critic", "epochs": 500}),
+    "pro-actor": ("Pro task, KT actor from --teacher CKPT, 500 epochs",
+                  {"task": "pro", "kt": "actor", "epochs": 500}),
+    "pro-collect": ("Pro task, KT collect (teacher drives episodes) from --teacher CKPT, 500 epochs",
+                    {"task": "pro", "kt": "collect", "epochs": 500}),
+    "pro-scratch": ("Pro task from scratch (KT baseline; early-noise schedule), 500 epochs",
+                    {"task": "pro", "kt": "scratch", "epochs": 500}),
+}
+QUICK = {"epochs": 2, "cycles": 5, "batches": 10, "test_rollouts": 2, "buffer_size": 100_000}
+"""--quick: applied after the preset, before explicit flags (same for every preset)."""
+
+CHOICES = {"task": ("position", "pro"), "reward": ("paper", "xyz_z", "sparse", "dis"),
+           "reset_mode": ("inplace", "exact"),
+           "sync": ("params", "grads"), "kt": ("actor-critic", "actor", "collect", "scratch"),
+           "preset": tuple(PRESETS)}
+
+
+class UsageError(Exception):
+    """A user mistake (bad flag, missing or unreadable checkpoint): one sentence, exit code 2."""
+
+
+# ------------------------------------------------------------------------------------- settings
+def _field_docs():
+    """Docstring literal under each Config field (shown by --help)."""
+    tree = ast.parse(Path(__file__).read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Config")
+    docs = {}
+    for a, b in zip(cls.body, cls.body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            docs[a.target.id] = b.value.value
+    return docs
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """CLI misuse: one line on stderr, exit code 2, no usage dump."""
+        sys.stderr.write(f"train.py: error: {message} (see python train.py --help)\n")
+        sys.exit(2)
+
+
+def build_parser():
+    """argparse parser with one flag per Config field (--field-name); defaults are not filled in."""
+    epilog = "presets (--preset NAME, add --quick for a few-minute version):\n" + "\n".join(
+        f"  {k:17s} {d}" for k, (d, _) in PRESETS.items())
+    p = _Parser(description=__doc__.split("\n\n")[0], epilog=epilog,
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                argument_default=argparse.SUPPRESS)
+    docs = _field_docs()
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        help_ = f"{docs.get(f.name, '')} (default: {default})"
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_)
+        else:
+            typ = type(default) if default is not None else str
+            choices = CHOICES.get(f.name)
+            if choices:
+                help_ = f"{help_}; one of: {', '.join(choices)}"
+            p.add_argument(flag, type=typ, choices=choices, help=help_,
+                           metavar=f.name.upper() if choices else None)
+    return p
+
+
+def parse_config(argv=None):
+    """Config from the command line: defaults < preset < --quick < explicit flags (< --resume's file).
+
+    Raises UsageError for inconsistent settings; argparse itself exits 2 on malformed flags.
+    """
+    given = vars(build_parser().parse_args(argv))
+    if "resume" in given:
+        path = Path(given["resume"])
+        try:
+            saved = json.loads((path / "config.json").read_text())
+        except (OSError, ValueError):
+            raise UsageError(f"cannot read {path / 'config.json'}; --resume needs a run folder "
+                             "written by train.py (e.g. runs/position-s123).") from None
+        known = {f.name for f in dataclasses.fields(Config)}
+        cfg = Config(**{k: v for k, v in saved.items() if k in known})
+        for k in ("init_from", "benchmark"):
+            setattr(cfg, k, Config.__dataclass_fields__[k].default)
+    else:
+        cfg = Config()
+        preset = given.get("preset", cfg.preset)
+        for k, v in PRESETS[preset][1].items():
+            setattr(cfg, k, v)
+        if given.get("quick", False):
+            for k, v in QUICK.items():
+                setattr(cfg, k, v)
+    for k, v in given.items():
+        setattr(cfg, k, v)
+    check_config(cfg)
+    return cfg
+
+
+def check_config(cfg):
+    """Refuse settings that cannot work, with one sentence naming the fix (UsageError)."""
+    for k in ("workers", "epochs", "cycles", "rollouts", "batches", "batch_size", "buffer_size"):
+        if getattr(cfg, k) < 1:
+            raise UsageError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(cfg, k)}.")
+    if cfg.test_rollouts < 0:
+        raise UsageError(f"--test-rollouts must be >= 0, got {cfg.test_rollouts}.")
+    if not 0.0 <= cfg.future_p <= 1.0:
+        raise UsageError(f"--future-p must be in [0, 1], got {cfg.future_p}.")
+    if cfg.timeout <= 0:
+        raise UsageError(f"--timeout must be positive, got {cfg.timeout}.")
+    if cfg.env_module and not cfg.env_id:
+        raise UsageError("--env-module only makes sense with --env-id ID.")
+    if cfg.env_id:
+        if cfg.kt:
+            raise UsageError("--kt works only on the cube tasks; drop --env-id or --kt.")
+        try:
+            if cfg.env_module:
+                importlib.import_module(cfg.env_module)
+            gym.spec(cfg.env_id)
+        except Exception as e:  # noqa: BLE001 - any import/registry failure is a user error here
+            raise UsageError(f"cannot find env {cfg.env_id!r} ({type(e).__name__}: {e}); register it "
+                             "or pass --env-module with the package that does.") from None
+    if cfg.kt:
+        if cfg.task != "pro":
+            raise UsageError(f"--kt {cfg.kt} transfers to the Pro task; add --task pro.")
+        if cfg.kt != "scratch" and not cfg.teacher and not cfg.resume:
+            raise UsageError(f"--kt {cfg.kt} needs --teacher CKPT (a position-task checkpoint).")
+        if cfg.init_from:
+            raise UsageError("--init-from and --kt both set the starting weights; use only one.")
+        if cfg.teacher:
+            import kt  # refuses a teacher of the wrong task or observation / action layout
+
+            try:
+                kt.load_teacher(_load_ckpt(cfg.teacher, "--teacher"))
+            except kt.KTError as e:
+                raise UsageError(f"--teacher: {e}") from None
+    if cfg.preset == "dr-tune" and not cfg.init_from and not cfg.resume:
+        raise UsageError("preset dr-tune tunes a trained agent; add --init-from CKPT (a non-DR run's "
+                         "checkpoint).")
+    if cfg.init_from and not cfg.resume:
+        ckpt = _load_ckpt(cfg.init_from, "--init-from")
+        want_task = None if cfg.env_id else cfg.task
+        if ckpt.get("task") != want_task or ckpt.get("env_id") != cfg.env_id:
+            raise UsageError(f"--init-from {cfg.init_from} was trained on "
+                             f"{ckpt.get('env_id') or ckpt.get('task')!r}, not on "
+                             f"{cfg.env_id or cfg.task!r}; pass a checkpoint of the same task.")
+    if cfg.resume:
+        _load_ckpt(Path(cfg.resume) / "checkpoint.pt", "--resume")
+
+
+def _load_ckpt(path, what):
+    """ddpg.load_checkpoint with the failure turned into a UsageError naming the flag."""
+    try:
+        with warnings.catch_warnings():  # torch warns about foreign pickles before refusing them
+            warnings.simplefilter("ignore")
+            return ddpg.load_checkpoint(str(path))
+    except ddpg.CheckpointError as e:
+        raise UsageError(f"{what}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - an untrusted file may fail in any way
+        raise UsageError(f"{what}: cannot read checkpoint {path} ({type(e).__name__}); pass a "
+                         "checkpoint.pt written by train.py.") from None
+
+
+def prepare_run(cfg):
+    """Create <run_dir>/<name>/ and write config.json (or reuse the folder on --resume)."""
+    if cfg.resume:
+        path = Path(cfg.resume)
+    else:
+        base = cfg.name or f"{cfg.preset}{'-quick' if cfg.quick else ''}-s{cfg.seed}"
+        path = Path(cfg.run_dir) / base
+        if cfg.name and path.exists():
+            raise UsageError(f"{path} already exists; pick another --name or continue it with "
+                             f"--resume {path}.")
+        i = 1
+        while path.exists():
+            path = Path(cfg.run_dir) / f"{base}_{i}"
+            i += 1
+        path.mkdir(parents=True)
+        cfg.name = path.name
+    (path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    return path
+
+
+# ------------------------------------------------------------------------------------- env
+def make_env(cfg):
+    """The training env: the cube task (env.make) or any registered gymnasium goal env."""
+    if cfg.env_id:
+        if cfg.env_module:
+            importlib.import_module(cfg.env_module)
+        return gym.make(cfg.env_id)
+    import env as cube_env  # imported here so that --env-id runs need no PyBullet
+
+    return cube_env.make(cfg.task, reward=cfg.reward, domain_randomization=cfg.domain_randomization,
+                         xy_threshold=cfg.xy_threshold, ori_threshold=cfg.ori_threshold,
+                         reset_mode=cfg.reset_mode)
+
+
+def episode_length(env):
+    """Agent steps per episode: the cube env's settings, else the TimeLimit's max_episode_steps."""
+    settings = getattr(env.unwrapped, "settings", None)
+    if settings is not None and getattr(settings, "episode_steps", None):
+        return int(settings.episode_steps)
+    if env.spec is not None and env.spec.max_episode_steps:
+        return int(env.spec.max_episode_steps)
+    raise UsageError("the env has no episode length; register it with max_episode_steps=T.")
+
+
+def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=None, det_mask=None):
+    """Run `n` episodes of T steps; returns (episodes dict for her.ReplayBuffer, stats dict).
+
+    episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
+    actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success, mean
+    pos_error / ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards).
+    With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
+    """
+    space = env.observation_space
+    od, gd = space["observation"].shape[0], space["desired_goal"].shape[0]
+    ad = env.action_space.shape[0]
+    ep = {"obs": np.zeros((n, T + 1, od), np.float32), "ag": np.zeros((n, T + 1, gd), np.float32),
+          "g": np.zeros((n, T, gd), np.float32), "actions": np.zeros((n, T, ad), np.float32)}
+    keys = ("is_success", "pos_success", "ori_success", "pos_error", "ori_error", "score")
+    stats = {k: np.full(n, np.nan) for k in keys}
+    t_env = t_act = 0.0
+    for i in range(n):
+        t0 = time.perf_counter()
+        o, _ = env.reset()
+        t_env += time.perf_counter() - t0
+        use_teacher = teacher is not None and bool(teacher_mask[i])
+        score, pos_err, ori_err = 0.0, [], []
+        for t in range(T):
+            ep["obs"][i, t], ep["ag"][i, t], ep["g"][i, t] = (o["observation"], o["achieved_goal"],
+                                                              o["desired_goal"])
+            t0 = time.perf_counter()
+            if use_teacher:
+                a = teacher.act(o["observation"], o["desired_goal"], explore=not det_mask[i],
+                                noise_eps=noise[0], random_eps=noise[1], rng=rng)
+            else:
+                a = agent.act(o["observation"], o["desired_goal"], explore=explore,
+                              noise_eps=noise[0], random_eps=noise[1], rng=rng)
+            t1 = time.perf_counter()
+            o, r, terminated, truncated, info = env.step(a)
+            t_env += time.perf_counter() - t1
+            t_act += t1 - t0
+            ep["actions"][i, t] = a
+            score += float(info.get("rrc_score", r))
+            pos_err.append(info.get("pos_error", np.nan))
+            ori_err.append(info.get("ori_error", np.nan))
+            if terminated or (truncated and t < T - 1):
+                raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
+                                   "needs fixed-length goal envs (no termination).")
+        ep["obs"][i, T], ep["ag"][i, T] = o["observation"], o["achieved_goal"]
+        for k in ("is_success", "pos_success", "ori_success"):
+            stats[k][i] = float(info.get(k, np.nan))
+        stats["pos_error"][i], stats["ori_error"][i] = np.mean(pos_err), np.mean(ori_err)
+        stats["score"][i] = score
+    return ep, stats, t_env, t_act
+
+
+# ------------------------------------------------------------------------------------- workers
+def seed_everything(seed):
+    """The one place where seeding happens: python, numpy (global + Generator) and torch."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def rng_state(rng):
+    """RNG states as plain python / tensor values (loadable with weights_only=True)."""
+    return {"python": _listify(random.getstate()), "numpy_generator": rng.bit_generator.state,
+            "torch": torch.get_rng_state()}
+
+
+def _listify(x):
+    return [_listify(v) for v in x] if isinstance(x, (tuple, list)) else x
+
+
+def set_rng_state(rng, state):
+    """Inverse of rng_state."""
+    v, internal, gauss = state["python"]
+    random.setstate((v, tuple(internal), gauss))
+    rng.bit_generator.state = state["numpy_generator"]
+    torch.set_rng_state(state["torch"])
+
+
+def make_agent(cfg, env):
+    """A ddpg.DDPG sized from the env's spaces, with DDPGConfig fields taken from cfg by name."""
+    space = env.observation_space
+    od, gd = space["observation"].shape[0], space["desired_goal"].shape[0]
+    ad = env.action_space.shape[0]
+    high = env.action_space.high
+    max_action = float(high[0])
+    if not np.allclose(high, max_action) or not np.allclose(env.action_space.low, -max_action):
+        raise RuntimeError("train.py needs a symmetric box action space with one bound for all dims.")
+    dcfg = ddpg.DDPGConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ddpg.DDPGConfig)
+                              if hasattr(cfg, f.name)})
+    bounds = getattr(env.unwrapped, "reward_bounds", None)
+    return ddpg.DDPG(od, gd, ad, max_action, dcfg, bounds), (od, gd, ad, max_action)
+
+
+def update_normalizer(agent, episodes, T, her_args, rng):
+    """Normalizer update from T HER-sampled transitions of the new episodes (FACTS 4.2).
+
+    o_norm sees the sampled obs, g_norm the (relabelled) goals; recompute_stats merges the local
+    sums across workers, so all workers hold the same mean and std afterwards.
+    """
+    agent.update_normalizer(her.sample_her_transitions(episodes, T, rng=rng, **her_args))
+
+
+def all_mean(values):
+    """Average a dict of floats over all workers (NaN-aware: workers without a value are skipped)."""
+    keys = sorted(values)
+    v = torch.tensor([values[k] for k in keys], dtype=torch.float64)
+    ok = torch.isfinite(v)
+    t = torch.cat([torch.where(ok, v, torch.zeros_like(v)), ok.double()])
+    dist.all_reduce(t)
+    s, c = t[: len(keys)], t[len(keys):]
+    return {k: float(s[i] / c[i]) if c[i] > 0 else float("nan") for i, k in enumerate(keys)}
+
+
+def make_checkpoint(agent, cfg, epoch, env_steps, rng_states, metrics):
+    """The ddpg-her-v1 checkpoint dict (CONTRACT.md, ddpg.py section) of the current agent."""
+    return ddpg.build_checkpoint(agent, task=None if cfg.env_id else cfg.task, env_id=cfg.env_id,
+                                 epoch=epoch, env_steps=env_steps, config=dataclasses.asdict(cfg),
+                                 rng={"workers": rng_states}, metrics=metrics)
+
+
+def worker(rank, world, cfg, run_path):
+    """One worker's whole training run (every worker executes the same loop)."""
+    torch.set_num_threads(1)
+    rng = seed_everything(cfg.seed + rank)
+    is_main = rank == 0
+    parent_pid = int(os.environ.get("TRAIN_PARENT_PID", "0"))  # set by launch(), not by torchrun
+    env = make_env(cfg)
+    T = episode_length(env)
+    agent, dims = make_agent(cfg, env)
+    mask, window = her.env_her_params(env, T)
+    reward_fn = env.unwrapped.compute_reward
+    her_args = {"future_p": cfg.future_p, "relabel_mask": mask, "goal_window": window,
+                "reward_fn": reward_fn}
+    buffer = her.ReplayBuffer(T, dims[0], dims[1], dims[2], size=cfg.buffer_size, rng=rng)
+
+    teacher = None
+    if cfg.kt:
+        import kt  # knowledge transfer (issue 4): only needed for --kt runs
+
+        if not cfg.resume or cfg.kt == "collect":  # a resumed student's weights come from its checkpoint
+            teacher = kt.build_student(cfg.kt, cfg.teacher, agent, kt.settings_from(cfg))
+    start_epoch, env_steps, best = 0, 0, -math.inf
+    ckpt_path = run_path / "checkpoint.pt"
+    if cfg.resume:
+        ckpt = ddpg.load_checkpoint(str(ckpt_path))
+        agent.load_state_dict(ckpt)
+        start_epoch, env_steps = ckpt["epoch"] + 1, ckpt["env_steps"]
+        best = ckpt.get("metrics", {}).get("best", -math.inf)
+        states = ckpt.get("rng", {}).get("workers") or []
+        if len(states) == world:
+            set_rng_state(rng, states[rank])
+    elif cfg.init_from:
+        agent.load_state_dict(ddpg.load_checkpoint(cfg.init_from))
+    ddpg.broadcast_from_rank0(agent)  # fresh inits differ across workers (seed + rank)
+    # first reset seeds the env (seed + rank); a resumed run draws a fresh env seed from its RNG
+    env.reset(seed=cfg.seed + rank if start_epoch == 0 else int(rng.integers(2**31)))
+
+    writer = pbar = None
+    if is_main:
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        writer = SummaryWriter(str(run_path), purge_step=start_epoch) if cfg.tensorboard else None
+        pbar = tqdm(total=(cfg.epochs - start_epoch) * cfg.cycles, unit="cycle", mininterval=1.0,
+                    dynamic_ncols=True, desc=run_path.name)
+    steps_per_epoch = (cfg.cycles * cfg.rollouts + cfg.test_rollouts) * T * world
+    t_start = time.time()
+    wall_before = 0.0
+    if is_main and cfg.resume and (run_path / "progress.csv").exists():
+        with open(run_path / "progress.csv") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < start_epoch]
+        wall_before = float(rows[-1]["wall_time"]) if rows else 0.0
+        (run_path / "progress.csv").unlink()
+        for r in rows:  # rows written after the last checkpoint are dropped (they get redone)
+            write_progress(run_path / "progress.csv", r)
+
+    for epoch in range(start_epoch, cfg.epochs):
+        t_epoch = time.perf_counter()
+        timing = {"env": 0.0, "act": 0.0, "learn": 0.0}
+        losses = {"actor_loss": [], "critic_loss": [], "q_mean": []}
+        explore_success, teacher_share = [], []
+        noise = (cfg.noise_eps, cfg.random_eps)
+        if cfg.kt:
+            noise = kt.exploration_noise(epoch, cfg)
+        for cycle in range(cfg.cycles):
+            if parent_pid and os.getppid() != parent_pid:
+                raise RuntimeError("the launching train.py process is gone; stopping this worker.")
+            tmask = dmask = None
+            if teacher is not None:
+                tmask, dmask = kt.teacher_episodes(epoch, cfg.rollouts, rng)
+                teacher_share.append(tmask)
+            episodes, st, te, ta = rollout(env, agent, cfg.rollouts, T, True, noise, rng,
+                                           teacher, tmask, dmask)
+            timing["env"] += te
+            timing["act"] += ta
+            explore_success.append(st["is_success"])
+            t0 = time.perf_counter()
+            buffer.store(episodes)
+            update_normalizer(agent, episodes, T, her_args, rng)
+            for _ in range(cfg.batches):
+                out = agent.update(buffer.sample(cfg.batch_size, rng=rng, **her_args))
+                for k, values in losses.items():
+                    v = float(out[k])
+                    if not math.isfinite(v):
+                        raise FloatingPointError(
+                            f"{k} became {v} at epoch {epoch} cycle {cycle}; the run stopped "
+                            f"before saving, so {ckpt_path} still holds the last good epoch.")
+                    values.append(v)
+            agent.soft_update()
+            timing["learn"] += time.perf_counter() - t0
+            if pbar is not None:
+                pbar.update(1)
+                done = env_steps + (cycle + 1) * cfg.rollouts * T * world
+                pbar.set_postfix_str(f"epoch {epoch} env steps {done:,} "
+                                     f"({(done - env_steps) / (time.perf_counter() - t_epoch):.0f}/s)")
+        # test: deterministic episodes, stored and fed to the normalizer as well (paper 90/10)
+        local = {"explore_success": float(np.mean(explore_success)),
+                 "noise_eps": noise[0], "random_eps": noise[1]}
+        if teacher_share:
+            local["teacher_share"] = float(np.mean(teacher_share))
+        if cfg.test_rollouts:
+            episodes, st, te, ta = rollout(env, agent, cfg.test_rollouts, T, False, noise, rng)
+            timing["env"] += te
+            timing["act"] += ta
+            t0 = time.perf_counter()
+            buffer.store(episodes)
+            update_normalizer(agent, episodes, T, her_args, rng)
+            timing["learn"] += time.perf_counter() - t0
+            local.update({"success_rate": np.mean(st["is_success"]), "test_score": np.mean(st["score"]),
+                          "pos_success": np.mean(st["pos_success"]),
+                          "ori_success": np.mean(st["ori_success"]),
+                          "pos_error": np.mean(st["pos_error"]), "ori_error": np.mean(st["ori_error"])})
+        local.update({k: float(np.mean(v)) for k, v in losses.items()})
+        local.update({f"time_{k}": v for k, v in timing.items()})
+        local["time_epoch"] = time.perf_counter() - t_epoch
+        metrics = all_mean(local)
+        env_steps += steps_per_epoch
+        states = [None] * world
+        dist.all_gather_object(states, rng_state(rng))
+        if is_main:
+            key = "success_rate" if cfg.test_rollouts else "explore_success"
+            score = metrics.get(key, float("nan"))
+            improved = math.isfinite(score) and score >= best
+            best = max(best, score) if math.isfinite(score) else best
+            row = {"epoch": epoch, "env_steps": env_steps,
+                   "wall_time": round(wall_before + time.time() - t_start, 2), **progress_fields(metrics, cfg)}
+            ckpt = make_checkpoint(agent, cfg, epoch, env_steps, states, {**row, "best": best})
+            ddpg.save_checkpoint(str(ckpt_path), ckpt)
+            if improved:
+                ddpg.save_checkpoint(str(run_path / "best.pt"), ckpt)
+            write_progress(run_path / "progress.csv", row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k != "epoch":
+                        writer.add_scalar(k, v, epoch)
+                writer.flush()
+            pbar.write(f"epoch {epoch}: success {row.get('success_rate', float('nan')):.3f} "
+                       f"test_score {row.get('test_score', float('nan')):.1f} "
+                       f"critic_loss {row['critic_loss']:.4f} env_steps {env_steps:,}")
+    if is_main:
+        pbar.close()
+        if writer is not None:
+            writer.close()
+    if cfg.save_worker_states:
+        ddpg.save_checkpoint(str(run_path / f"worker{rank}.pt"),
+                             make_checkpoint(agent, cfg, cfg.epochs - 1, env_steps, [], {}))
+    dist.barrier()
+    env.close()
+
+
+PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "critic_loss", "q_mean",
+            "time_epoch", "time_env", "time_act", "time_learn")
+PROGRESS_PRO = ("pos_success", "ori_success", "success", "pos_error", "ori_error")
+
+
+def progress_fields(metrics, cfg):
+    """The progress.csv columns after epoch/env_steps/wall_time (Pro runs add pose columns)."""
+    row = {k: metrics[k] for k in PROGRESS if k in metrics}
+    if cfg.task == "pro" and not cfg.env_id and "success_rate" in metrics:
+        row.update({k: metrics[k] for k in PROGRESS_PRO if k in metrics})
+        row["success"] = metrics["success_rate"]  # both position and orientation reached
+    if cfg.kt:  # the exploration schedule of kt.py, and COLLECT's share of teacher episodes
+        row.update({k: metrics[k] for k in ("noise_eps", "random_eps", "teacher_share") if k in metrics})
+    return {k: round(v, 6) for k, v in row.items()}
+
+
+def write_progress(path, row):
+    """Append one row to progress.csv (header on first write)."""
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _is_collective_error(e):
+    """True for errors that only say a peer went away (not the root cause of a failure)."""
+    text = f"{type(e).__name__} {e}".lower()
+    return isinstance(e, dist.DistError) or any(
+        s in text for s in ("gloo", "connection closed", "connection reset", "timed out", "broken pipe"))
+
+
+def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_pid):
+    """Spawned process: set up gloo, run the worker, report any failure to the parent."""
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
+                       "TRAIN_PARENT_PID": str(parent_pid)})
+    try:
+        cfg = Config(**cfg_dict)
+        dist.init_process_group("gloo", init_method=init_method, rank=rank, world_size=world,
+                                timeout=datetime.timedelta(seconds=cfg.timeout))
+        worker(rank, world, cfg, Path(run_path))
+        dist.destroy_process_group()
+    except BaseException as e:  # noqa: BLE001 - everything is reported to the parent
+        errors.put((rank, time.time(), _is_collective_error(e), f"{type(e).__name__}: {e}",
+                    traceback.format_exc()))
+        sys.exit(1)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch(cfg):
+    """Run training with cfg.workers local processes; returns the run folder.
+
+    The parent watches the workers: when one raises or dies, all are stopped (within about a
+    second) and RuntimeError names the worker and the cause. Checkpoints are atomic, so the last
+    one stays loadable.
+    """
+    run_path = prepare_run(cfg)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    ctx = mp.get_context("spawn")
+    errors = ctx.Queue()
+    init = f"tcp://127.0.0.1:{_free_port()}"
+    procs = [ctx.Process(target=_worker_entry, name=f"worker{r}",
+                         args=(r, cfg.workers, dataclasses.asdict(cfg), str(run_path), init, errors,
+                               os.getpid()))
+             for r in range(cfg.workers)]
+    for p in procs:
+        p.start()
+    failure = None
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+    try:
+        while True:
+            codes = [p.exitcode for p in procs]
+            if all(c == 0 for c in codes):
+                break
+            if any(c not in (None, 0) for c in codes):
+                time.sleep(1.0)  # let the other workers' reports arrive, then pick the root cause
+                failure = _root_cause(procs, errors)
+                break
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        failure = "interrupted (Ctrl-C or SIGTERM)"
+    finally:
+        _stop(procs)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    if failure:
+        raise RuntimeError(f"{failure}; all workers were stopped. The last checkpoint "
+                           f"({run_path / 'checkpoint.pt'}) is loadable; continue with "
+                           f"--resume {run_path}.")
+    return run_path
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _root_cause(procs, errors):
+    """'worker R failed: cause' for the first real failure (peers' collective errors come last)."""
+    reports = {}
+    while True:
+        try:
+            rank, t, collective, msg, tb = errors.get(timeout=0.1)
+        except queue.Empty:
+            break
+        reports[rank] = (collective, t, msg, tb)
+    raised = sorted((t, r) for r, (c, t, _, _) in reports.items() if not c)
+    if raised:
+        r = raised[0][1]
+        sys.stderr.write(reports[r][3])
+        return f"worker {r} failed: {reports[r][2]}"
+    for r, p in enumerate(procs):
+        if p.exitcode not in (None, 0) and r not in reports:
+            code = p.exitcode
+            how = f"signal {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
+            return f"worker {r} died ({how})"
+    silent = [r for r in range(len(procs)) if r not in reports]
+    if silent:  # everyone who reported only timed out waiting: the silent worker hung
+        return (f"worker {silent[0]} stopped responding (its peers timed out after --timeout "
+                f"seconds waiting for it)")
+    r = min(reports, key=lambda k: reports[k][1])
+    return f"worker {r} failed: {reports[r][2]}"
+
+
+def _stop(procs):
+    """Terminate, then kill, every still-running worker."""
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.time() + 5
+    for p in procs:
+        p.join(max(0.0, deadline - time.time()))
+        if p.is_alive():
+            p.kill()
+            p.join()
+
+
+def run_torchrun(cfg):
+    """Entry under torchrun: the world comes from RANK / WORLD_SIZE / MASTER_ADDR (env://)."""
+    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=cfg.timeout))
+    box = [None]
+    if rank == 0:
+        box = [str(prepare_run(cfg)), dataclasses.asdict(cfg)]
+    else:
+        box = [None, None]
+    dist.broadcast_object_list(box, 0)
+    cfg = Config(**box[1])
+    try:
+        worker(rank, world, cfg, Path(box[0]))
+    except Exception as e:
+        sys.stderr.write(f"train.py: worker {rank} failed: {type(e).__name__}: {e}\n")
+        raise
+    dist.destroy_process_group()
+    return Path(box[0])
+
+
+# ------------------------------------------------------------------------------------- benchmark
+def benchmark(cfg):
+    """End-to-end env steps/s with 1 and 2 workers, and the learner's share of an epoch.
+
+    Runs one epoch at the given settings (default here: 5 cycles of the paper's 2 rollouts and 40
+    updates, 1 test episode: the paper's 10 % share of test steps) and reads progress.csv: steps/s = env steps / epoch time;
+    learner_share = time_learn / time_epoch; learner_over_env = (time_epoch - time_env) / time_env
+    (everything that is not env stepping: acting, HER sampling, updates, syncs, normalizer, logging).
+    """
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for w in (1, 2):
+            c = dataclasses.replace(cfg, workers=w, epochs=1, run_dir=tmp, name=f"bench{w}",
+                                    benchmark=False, tensorboard=False)
+            with open(launch(c) / "progress.csv") as f:
+                row = next(csv.DictReader(f))
+            steps = int(row["env_steps"])
+            te, tl, tep = (float(row[k]) for k in ("time_env", "time_learn", "time_epoch"))
+            updates = c.cycles * c.batches
+            out[f"workers{w}"] = {"env_steps_per_s": round(steps / tep, 1),
+                                  "updates_per_s_incl_sampling": round(updates / tl, 1),
+                                  "env_steps_per_s_per_worker": round(steps / w / tep, 1),
+                                  "learner_share": round(tl / tep, 3),
+                                  "learner_over_env": round((tep - te) / te, 3),
+                                  "time_epoch_s": round(tep, 2)}
+        out["speedup_2_vs_1"] = round(out["workers2"]["env_steps_per_s"]
+                                      / out["workers1"]["env_steps_per_s"], 3)
+    print(json.dumps(out))
+    return out
+
+
+def main(argv=None):
+    """CLI entry: parse, then spawn workers (or join torchrun's world); returns the exit code.
+
+    argv: command-line arguments (default sys.argv[1:]) or a ready Config (from python code).
+    """
+    try:
+        if isinstance(argv, Config):
+            cfg, argv = argv, []
+            check_config(cfg)
+        else:
+            cfg = parse_config(argv)
+        if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+            run_torchrun(cfg)
+            return 0
+        if cfg.benchmark:
+            if "--cycles" not in (argv if argv is not None else sys.argv):
+                cfg.cycles, cfg.test_rollouts = 5, 1  # 10 % test episodes, as 50 cycles + 10 tests
+            benchmark(cfg)
+            return 0
+        path = launch(cfg)
+    except UsageError as e:
+        sys.stderr.write(f"train.py: error: {e}\n")
+        return 2
+    except RuntimeError as e:
+        sys.stderr.write(f"train.py: {e}\n")
+        return 1
+    print(f"run finished: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
