@@ -650,7 +650,17 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=300, help="number of timed updates for --benchmark")
     p.add_argument("--workers", type=int, default=1,
                    help="with --benchmark: also time N local gloo workers syncing params / grads")
+    p.add_argument("--slim", nargs=2, metavar=("SRC", "DST"),
+                   help="write SRC's actor, critic and normalizers (no optimizers, targets, RNG) to DST")
     args = p.parse_args(argv)
+    if args.slim:
+        try:
+            save_checkpoint(args.slim[1], slim_checkpoint(load_checkpoint(args.slim[0])))
+        except CheckpointError as e:
+            print(f"ddpg.py: error: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.slim[1]} ({os.path.getsize(args.slim[1]) / 1e6:.1f} MB)")
+        return 0
     if not args.benchmark:
         p.print_help()
         return 0

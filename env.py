@@ -187,14 +187,18 @@ def sample_goal(task, rng):
     return np.concatenate([xy, [z], quat])
 
 
-def sample_rrc_trajectory(task, rng):
+def sample_rrc_trajectory(task, rng, goal_duration=None):
     """RRC 2021 goal trajectory [(t, goal), ...] with t = 0, 30000, 40000, ..., 110000.
 
     Like ``move_cube_on_trajectory.sample_goal`` (10 goals); goals of difficulty 3 for 'position'
-    (arrays (3,)) and difficulty-4 poses for 'pro' (arrays (7,)).
+    (arrays (3,)) and difficulty-4 poses for 'pro' (arrays (7,)). `goal_duration` (simulator steps)
+    replaces the schedule by t = 0, d, 2d, ... (the reference Pro test script used d = 5000).
     """
     _check_choice("task", task, ("position", "pro"))
-    times = [0] + list(range(RRC_FIRST_GOAL_DURATION, RRC_EPISODE_LENGTH, RRC_GOAL_DURATION))
+    if goal_duration is not None and not 0 < int(goal_duration) <= RRC_EPISODE_LENGTH:
+        raise ValueError(f"goal_duration must be in 1..{RRC_EPISODE_LENGTH} simulator steps, got {goal_duration}.")
+    times = ([0] + list(range(RRC_FIRST_GOAL_DURATION, RRC_EPISODE_LENGTH, RRC_GOAL_DURATION))
+             if goal_duration is None else list(range(0, RRC_EPISODE_LENGTH, int(goal_duration))))
     return [(t, sample_goal(task, rng)) for t in times]
 
 

@@ -224,6 +224,8 @@ class EvalSettings:
     """actions per episode; fewer than 2400 truncates the episode (scores then not comparable)"""
     workers: int = 0
     """parallel episode processes (0 = number of available cores)"""
+    goal_duration: int | None = None
+    """simulator steps per goal instead of the RRC 2021 schedule (reference Pro test script: 5000)"""
 
 
 class UsageError(Exception):
@@ -337,11 +339,11 @@ def make_policy(spec, task, rng):
     return lambda obs: policy({**obs, "desired_goal": obs["desired_goal"][:3], "achieved_goal": obs["achieved_goal"][:3]})
 
 
-def trajectories_for(task, n, seed):
+def trajectories_for(task, n, seed, goal_duration=None):
     """The first n RRC goal trajectories of seed ``seed`` (env.sample_rrc_trajectory, one
     numpy Generator in sequence): the same seed gives the same list, and a longer list extends it."""
     rng = np.random.default_rng(seed)
-    return [_env().sample_rrc_trajectory(task, rng) for _ in range(n)]
+    return [_env().sample_rrc_trajectory(task, rng, goal_duration) for _ in range(n)]
 
 
 def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agent_steps=RRC_AGENT_STEPS,
@@ -399,7 +401,7 @@ def _episode_job(job):
 def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="episodes"):
     """Evaluate a policy spec on s.episodes seeded trajectories, in parallel; returns a list of
     episode dicts (sorted by index) with the trajectory added."""
-    trajs = trajectories_for(task, s.episodes, s.seed)
+    trajs = trajectories_for(task, s.episodes, s.seed, s.goal_duration)
     jobs = [{"index": i, "trajectory": trajs[i], "spec": spec, "task": task, "dr": s.dr, "stuck": s.stuck,
              "seed": s.seed, "env_seed": int(np.random.SeedSequence([s.seed, i]).generate_state(1)[0]),
              "agent_steps": s.agent_steps, "render_steps": render_steps if i == 0 else 0}
@@ -507,7 +509,7 @@ def write_json(path, results, task, spec, s):
 
 def cmd_evaluate(args):
     s = EvalSettings(episodes=args.episodes, seed=args.seed, task=args.task, dr=args.dr, stuck=args.stuck,
-                     agent_steps=args.agent_steps, workers=args.workers)
+                     agent_steps=args.agent_steps, workers=args.workers, goal_duration=args.goal_duration)
     video = args.video
     if args.ckpt is None and args.policy is None:
         if PRETRAINED.is_file():
@@ -970,6 +972,8 @@ def parse_args(argv=None):
     p.add_argument("--agent-steps", type=int, default=RRC_AGENT_STEPS,
                    help="actions per episode (default 2400 = 120,000 steps; fewer truncates)")
     p.add_argument("--workers", type=int, default=0, help="parallel episodes (default: available cores)")
+    p.add_argument("--goal-duration", type=int, help="simulator steps per goal instead of the RRC 2021 "
+                   "schedule (the reference Pro test script used 5000)")
     p.add_argument("--position-goal-only", action="store_true",
                    help="allow a position policy on --task pro, fed the goal's xyz only (Table 4 TEACHER)")
     p.add_argument("--table", choices=tuple(TABLES), help="print a paper table beside ours")
