@@ -952,6 +952,22 @@ def figure(t: Tables, which, out_dir="figures"):
     return t.footer(lines)
 
 
+def learning_curve(run, out=None):
+    """One run's learning curves (success rate, test score, and for Pro the pose errors) vs env steps,
+    drawn from its progress.csv into `out` (default <run>/learning_curve.png)."""
+    path = Path(run) / "progress.csv"
+    if not path.is_file():
+        raise UsageError(f"{path} does not exist; pass a run folder written by train.py (e.g. runs/position-s123).")
+    cols = read_progress(path)
+    x = _column(cols, STEPS_COLS, path)
+    panels = [(f"{c} vs experience", c, {Path(run).name: (x, cols[c], 1)})
+              for c in ("success_rate", "test_score", "pos_error", "ori_error")
+              if c in cols and np.isfinite(cols[c]).any()]
+    out = Path(out) if out else Path(run) / "learning_curve.png"
+    _plot(panels, out, "environment steps (all workers)")
+    return f"wrote {out} ({len(x)} epochs, {x[-1]:,.0f} env steps)"
+
+
 TABLES = {"1": table1, "2": table2, "3": table3, "4": table4, "raw": table_raw}
 
 
@@ -978,6 +994,7 @@ def parse_args(argv=None):
                    help="allow a position policy on --task pro, fed the goal's xyz only (Table 4 TEACHER)")
     p.add_argument("--table", choices=tuple(TABLES), help="print a paper table beside ours")
     p.add_argument("--figure", choices=("2", "dr", "kt"), help="draw a paper figure (PNG) from progress.csv")
+    p.add_argument("--curve", metavar="RUN", help="draw one run's learning curves (PNG) from its progress.csv")
     p.add_argument("--runs-dir", default="runs", help="where the runs live (default runs)")
     p.add_argument("--out-dir", default="figures", help="where figures are written (default figures)")
     p.add_argument("--quick", action="store_true", help="minutes-scale version (numbers not comparable)")
@@ -988,7 +1005,9 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     try:
-        if args.table or args.figure:
+        if args.curve:
+            print(learning_curve(args.curve))
+        elif args.table or args.figure:
             t = Tables(args.runs_dir, quick=args.quick, train=args.train, workers=args.workers)
             print(TABLES[args.table](t) if args.table else figure(t, args.figure, args.out_dir))
         else:

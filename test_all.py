@@ -444,6 +444,15 @@ def test_env_inplace_reset_restores_start_state_same_physics():
             assert np.abs(a.robot_state()[0] - b.robot_state()[0]).max() < 1e-4
 
 
+def test_env_uniform_goal_duration_schedule():
+    # the reference Pro test script's schedule: a new goal every 5000 simulator steps (24 goals)
+    traj = env.sample_rrc_trajectory("pro", np.random.default_rng(0), goal_duration=5000)
+    assert [t for t, _ in traj] == list(range(0, 120000, 5000))
+    assert all(g.shape == (7,) for _, g in traj)
+    with pytest.raises(ValueError, match="goal_duration"):
+        env.sample_rrc_trajectory("pro", np.random.default_rng(0), goal_duration=0)
+
+
 # ================================================================================================
 # her.py and ddpg.py: the learner (issue 3)
 # ================================================================================================
