@@ -1352,6 +1352,17 @@ def test_train_real_envs_position_then_pro_collect(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+def test_train_kt_quick_presets_default_to_the_shipped_teacher():
+    # the shipped policy is the teacher of every KT quick preset; a full-scale run must name one
+    assert train.SHIPPED_TEACHER.is_file()
+    for mode in ("actor-critic", "actor", "collect"):
+        cfg = train.parse_config(["--preset", f"pro-{mode}", "--quick"])
+        assert cfg.teacher == str(train.SHIPPED_TEACHER) and cfg.kt == mode and cfg.task == "pro"
+    assert train.parse_config(["--preset", "pro-scratch", "--quick"]).teacher is None
+    with pytest.raises(train.UsageError, match="needs --teacher"):
+        train.parse_config(["--preset", "pro-actor"])
+
+
 # ================================================================================================
 # kt.py: knowledge transfer (issue 4)
 # ================================================================================================

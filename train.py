@@ -114,31 +114,31 @@ class Config:
     """minibatch updates per cycle"""
     test_rollouts: int = 10
     """deterministic test episodes per worker per epoch (stored in the buffer too)"""
-    batch_size: int = 256
+    batch_size: int = ddpg.DDPGConfig.batch_size
     """minibatch size (transitions)"""
     buffer_size: int = 1_000_000
     """replay buffer capacity per worker (transitions)"""
     future_p: float = 0.8
     """HER relabel probability, 1 - 1/(1 + replay_k) with replay_k = 4; 0 switches HER off"""
-    gamma: float = 0.98
+    gamma: float = ddpg.DDPGConfig.gamma
     """discount factor"""
-    lr_actor: float = 1e-3
+    lr_actor: float = ddpg.DDPGConfig.lr_actor
     """actor Adam learning rate"""
-    lr_critic: float = 1e-3
+    lr_critic: float = ddpg.DDPGConfig.lr_critic
     """critic Adam learning rate"""
-    polyak: float = 0.95
+    polyak: float = ddpg.DDPGConfig.polyak
     """target networks: theta' <- polyak theta' + (1 - polyak) theta, once per cycle"""
-    action_l2: float = 1.0
+    action_l2: float = ddpg.DDPGConfig.action_l2
     """weight of the actor's action penalty mean((a / a_max)^2)"""
-    noise_eps: float = 0.2
+    noise_eps: float = ddpg.DDPGConfig.noise_eps
     """exploration Gaussian noise std as a fraction of max_action"""
-    random_eps: float = 0.3
+    random_eps: float = ddpg.DDPGConfig.random_eps
     """probability of a uniformly random exploration action"""
-    clip_obs: float = 200.0
+    clip_obs: float = ddpg.DDPGConfig.clip_obs
     """observations and goals are clipped to +-clip_obs before normalizing"""
-    clip_range: float = 5.0
+    clip_range: float = ddpg.DDPGConfig.clip_range
     """normalized inputs are clipped to +-clip_range"""
-    sync: str = "params"
+    sync: str = ddpg.DDPGConfig.sync
     """worker sync after every update: 'params' (average weights, paper) or 'grads' (average grads)"""
     init_from: str | None = None
     """start from this checkpoint's weights, optimizers and normalizers (DR tuning); epochs restart at 0"""
@@ -147,7 +147,7 @@ class Config:
     kt: str | None = None
     """knowledge transfer mode for --task pro: actor-critic, actor, collect or scratch (kt.py)"""
     teacher: str | None = None
-    """position-task teacher checkpoint for --kt actor-critic / actor / collect"""
+    """position-task teacher checkpoint for --kt actor-critic / actor / collect (--quick: pretrained/position.pt)"""
     kt_carry_normalizer: bool = True
     """KT: carry the teacher's full normalizer state (False = reference: its mean/std for one cycle)"""
     kt_early_noise: bool = True
@@ -190,6 +190,10 @@ CHOICES = {"task": ("position", "pro"), "reward": ("paper", "xyz_z", "sparse", "
            "reset_mode": ("inplace", "exact"),
            "sync": ("params", "grads"), "kt": ("actor-critic", "actor", "collect", "scratch"),
            "preset": tuple(PRESETS)}
+
+
+SHIPPED_TEACHER = Path(__file__).resolve().parent / "pretrained" / "position.pt"
+"""The shipped position-task policy: the default --teacher of the KT presets under --quick."""
 
 
 class UsageError(Exception):
@@ -266,6 +270,8 @@ def parse_config(argv=None):
                 setattr(cfg, k, v)
     for k, v in given.items():
         setattr(cfg, k, v)
+    if cfg.kt and cfg.kt != "scratch" and not cfg.teacher and cfg.quick and SHIPPED_TEACHER.is_file():
+        cfg.teacher = str(SHIPPED_TEACHER)  # the KT quick presets default to the shipped policy
     check_config(cfg)
     return cfg
 
