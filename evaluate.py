@@ -57,6 +57,10 @@ import ddpg
 # Scores are RRC 2021 episode scores (sum over 120,000 steps of -cost); deviations in m and rad
 # (Table 4 prints degrees). Table 1 is over 10 episodes, everything else over 15.
 # --------------------------------------------------------------------------------------------
+SEED_ROBOT_COLUMNS = tuple(f"Seed {seed} {where}" for seed in (0, 123, 200)
+                           for where in ("Rob1", "Rob5", "Rob6", "Sim"))
+"""Columns of the appendix raw tables B.2 and B.3: three robots and the simulator per seed."""
+
 PAPER = {
     "table1": {  # Table 1 "scores": mean, SD over 10 episodes
         "Simulation": {"Pushing": (-20399, 3799), "Cradling": (-6349, 1039), "Pinching": (-6198, 1840)},
@@ -107,9 +111,7 @@ PAPER = {
         "avg": (-16686, -8808, -15726, -9873, -15399, -11779),
     },
     "raw_ndr": {  # trained from scratch without DR
-        "columns": ("Seed 0 Rob1", "Seed 0 Rob5", "Seed 0 Rob6", "Seed 0 Sim",
-                    "Seed 123 Rob1", "Seed 123 Rob5", "Seed 123 Rob6", "Seed 123 Sim",
-                    "Seed 200 Rob1", "Seed 200 Rob5", "Seed 200 Rob6", "Seed 200 Sim"),
+        "columns": SEED_ROBOT_COLUMNS,
         "rows": (
             (-9970, -11190, -11512, -5635, -8789, -7328, -10030, -6579, -22824, -12436, -11927, -6965),
             (-11412, -9017, -11461, -5029, -8086, -10263, -13828, -6650, -12288, -10107, -19633, -7464),
@@ -130,9 +132,7 @@ PAPER = {
         "avg": (-9914, -11300, -12175, -5448, -9309, -8926, -10017, -6376, -16266, -13121, -15750, -7277),
     },
     "raw_tune": {  # trained without DR, then tuned with DR
-        "columns": ("Seed 0 Rob1", "Seed 0 Rob5", "Seed 0 Rob6", "Seed 0 Sim",
-                    "Seed 123 Rob1", "Seed 123 Rob5", "Seed 123 Rob6", "Seed 123 Sim",
-                    "Seed 200 Rob1", "Seed 200 Rob5", "Seed 200 Rob6", "Seed 200 Sim"),
+        "columns": SEED_ROBOT_COLUMNS,
         "rows": (
             (-8787, -9647, -7396, -5257, -7579, -6335, -6700, -6461, -8000, -10161, -7614, -5413),
             (-11681, -6962, -10088, -6809, -6344, -6729, -7252, -5724, -8219, -9995, -8555, -6481),
