@@ -902,8 +902,12 @@ def _plot(panels, path, xlabel):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
-    for ax, (title, ylabel, curves) in zip(axes[0], panels):
+    cols = min(3, len(panels))  # at most three panels per row
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (title, ylabel, curves) in zip(axes.flat, panels):
         for label, (x, y, n) in curves.items():
             ax.plot(x, y, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
         ax.set_title(title)
@@ -953,7 +957,7 @@ def figure(t: Tables, which, out_dir="figures"):
 
 
 def learning_curve(run, out=None):
-    """One run's learning curves (success rate, test score, and for Pro the pose errors) vs env steps,
+    """One run's learning curves (success rates, test score, pose errors where logged) vs env steps,
     drawn from its progress.csv into `out` (default <run>/learning_curve.png)."""
     path = Path(run) / "progress.csv"
     if not path.is_file():
@@ -961,7 +965,7 @@ def learning_curve(run, out=None):
     cols = read_progress(path)
     x = _column(cols, STEPS_COLS, path)
     panels = [(f"{c} vs experience", c, {Path(run).name: (x, cols[c], 1)})
-              for c in ("success_rate", "test_score", "pos_error", "ori_error")
+              for c in ("success_rate", "xy_success", "test_score", "xy_error", "pos_error", "ori_error")
               if c in cols and np.isfinite(cols[c]).any()]
     out = Path(out) if out else Path(run) / "learning_curve.png"
     _plot(panels, out, "environment steps (all workers)")

@@ -1331,6 +1331,10 @@ def test_train_real_envs_position_then_pro_collect(tmp_path):
     row = _train_progress(tmp_path / "pos")[0]
     assert int(row["env_steps"]) == 2 * 90
     assert float(row["test_score"]) < 0  # rrc_score sums are negative costs
+    # xy columns: the xy distance never exceeds the 3-D one, and 3-D success (2 cm) implies xy success
+    assert 0.0 <= float(row["xy_error"]) <= float(row["pos_error"])
+    assert float(row["xy_success"]) in (0.0, 1.0)
+    assert float(row["success_rate"]) <= float(row["xy_success"])
     # the position checkpoint teaches a Pro student (kt.py COLLECT: the teacher drives episodes)
     r = _train_run(tmp_path, "--preset", "pro-collect", "--teacher", str(tmp_path / "pos" / "best.pt"),
                    *small, "--name", "pro", timeout=300)
@@ -1361,6 +1365,22 @@ def test_train_kt_quick_presets_default_to_the_shipped_teacher():
     assert train.parse_config(["--preset", "pro-scratch", "--quick"]).teacher is None
     with pytest.raises(train.UsageError, match="needs --teacher"):
         train.parse_config(["--preset", "pro-actor"])
+
+
+def test_train_progress_csv_gains_columns_on_resume(tmp_path):
+    """A run resumed by a train.py that logs more columns rewrites progress.csv once with the union."""
+    path = tmp_path / "progress.csv"
+    train.write_progress(path, {"epoch": 0, "env_steps": 10, "success_rate": 0.0})
+    train.write_progress(path, {"epoch": 1, "env_steps": 20, "success_rate": 0.5})
+    train.write_progress(path, {"epoch": 2, "env_steps": 30, "success_rate": 1.0, "xy_error": 0.01})
+    train.write_progress(path, {"epoch": 3, "env_steps": 40, "success_rate": 1.0})  # a column missing
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert reader.fieldnames == ["epoch", "env_steps", "success_rate", "xy_error"]
+    assert [r["epoch"] for r in rows] == ["0", "1", "2", "3"]
+    assert [r["xy_error"] for r in rows] == ["", "", "0.01", ""]
+    assert [r["success_rate"] for r in rows] == ["0.0", "0.5", "1.0", "1.0"]
 
 
 # ================================================================================================
@@ -1883,3 +1903,28 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
                      "0.0300/3.0000", "0.1654/2.5957", "0.0400/4.0000", "0.0215/2.0159", "0.0241/2.2000"]
     assert any("--preset dr-scratch --seed 0" in x for x in raw)
+
+
+def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
+    """--curve draws one panel per logged column with data; a column added on resume (blank cells in
+    the early rows) still gets its panel, an all-blank one does not."""
+    run = tmp_path / "position-s0"
+    run.mkdir()
+    (run / "progress.csv").write_text("epoch,env_steps,wall_time,success_rate,test_score,xy_success,ori_error\n"
+                                      "0,1000,1.0,0.0,-100,,\n1,2000,2.0,0.0,-90,,\n2,3000,3.0,0.1,-80,0.4,\n")
+    seen = {}
+    real_plot = evaluate._plot
+
+    def spy(panels, path, xlabel):
+        seen["panels"] = panels
+        real_plot(panels, path, xlabel)
+
+    monkeypatch.setattr(evaluate, "_plot", spy)
+    msg = evaluate.learning_curve(run)
+    assert [p[1] for p in seen["panels"]] == ["success_rate", "xy_success", "test_score"]
+    x, y, _ = seen["panels"][1][2]["position-s0"]
+    assert list(x) == [1000, 2000, 3000] and np.isnan(y[:2]).all() and y[2] == 0.4
+    assert (run / "learning_curve.png").stat().st_size > 1000
+    assert "3 epochs" in msg and "3,000 env steps" in msg
+    with pytest.raises(evaluate.UsageError):
+        evaluate.learning_curve(tmp_path / "missing")

@@ -389,7 +389,9 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
 
     episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
     actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success, mean
-    pos_error / ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards).
+    pos_error / xy_error / ori_error over the steps, last-step xy_success (xy_error <= the env's
+    xy_threshold, the success r_xy of Eq. 3 rewards), score = sum of info['rrc_score'] (else of env
+    rewards).
     With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
     """
     space = env.observation_space
@@ -397,7 +399,9 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
     ad = env.action_space.shape[0]
     ep = {"obs": np.zeros((n, T + 1, od), np.float32), "ag": np.zeros((n, T + 1, gd), np.float32),
           "g": np.zeros((n, T, gd), np.float32), "actions": np.zeros((n, T, ad), np.float32)}
-    keys = ("is_success", "pos_success", "ori_success", "pos_error", "ori_error", "score")
+    keys = ("is_success", "pos_success", "ori_success", "xy_success", "pos_error", "xy_error", "ori_error",
+            "score")
+    xy_threshold = getattr(getattr(getattr(env, "unwrapped", env), "settings", None), "xy_threshold", np.nan)
     stats = {k: np.full(n, np.nan) for k in keys}
     t_env = t_act = 0.0
     for i in range(n):
@@ -405,7 +409,7 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
         o, _ = env.reset()
         t_env += time.perf_counter() - t0
         use_teacher = teacher is not None and bool(teacher_mask[i])
-        score, pos_err, ori_err = 0.0, [], []
+        score, pos_err, xy_err, ori_err = 0.0, [], [], []
         for t in range(T):
             ep["obs"][i, t], ep["ag"][i, t], ep["g"][i, t] = (o["observation"], o["achieved_goal"],
                                                               o["desired_goal"])
@@ -423,6 +427,7 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
             ep["actions"][i, t] = a
             score += float(info.get("rrc_score", r))
             pos_err.append(info.get("pos_error", np.nan))
+            xy_err.append(info.get("xy_error", np.nan))
             ori_err.append(info.get("ori_error", np.nan))
             if terminated or (truncated and t < T - 1):
                 raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
@@ -431,6 +436,8 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
         for k in ("is_success", "pos_success", "ori_success"):
             stats[k][i] = float(info.get(k, np.nan))
         stats["pos_error"][i], stats["ori_error"][i] = np.mean(pos_err), np.mean(ori_err)
+        stats["xy_error"][i] = np.mean(xy_err)
+        stats["xy_success"][i] = float(xy_err[-1] <= xy_threshold) if np.isfinite(xy_err[-1]) else np.nan
         stats["score"][i] = score
     return ep, stats, t_env, t_act
 
@@ -615,7 +622,8 @@ def worker(rank, world, cfg, run_path):
             local.update({"success_rate": np.mean(st["is_success"]), "test_score": np.mean(st["score"]),
                           "pos_success": np.mean(st["pos_success"]),
                           "ori_success": np.mean(st["ori_success"]),
-                          "pos_error": np.mean(st["pos_error"]), "ori_error": np.mean(st["ori_error"])})
+                          "pos_error": np.mean(st["pos_error"]), "ori_error": np.mean(st["ori_error"]),
+                          "xy_error": np.mean(st["xy_error"]), "xy_success": np.mean(st["xy_success"])})
         local.update({k: float(np.mean(v)) for k, v in losses.items()})
         local.update({f"time_{k}": v for k, v in timing.items()})
         local["time_epoch"] = time.perf_counter() - t_epoch
@@ -655,13 +663,14 @@ def worker(rank, world, cfg, run_path):
 
 
 PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "critic_loss", "q_mean",
-            "time_epoch", "time_env", "time_act", "time_learn")
+            "time_epoch", "time_env", "time_act", "time_learn",
+            "xy_success", "xy_error", "pos_error")  # test episodes: progress before success_rate moves
 PROGRESS_PRO = ("pos_success", "ori_success", "success", "pos_error", "ori_error")
 
 
 def progress_fields(metrics, cfg):
     """The progress.csv columns after epoch/env_steps/wall_time (Pro runs add pose columns)."""
-    row = {k: metrics[k] for k in PROGRESS if k in metrics}
+    row = {k: metrics[k] for k in PROGRESS if k in metrics and math.isfinite(metrics[k])}
     if cfg.task == "pro" and not cfg.env_id and "success_rate" in metrics:
         row.update({k: metrics[k] for k in PROGRESS_PRO if k in metrics})
         row["success"] = metrics["success_rate"]  # both position and orientation reached
@@ -671,10 +680,27 @@ def progress_fields(metrics, cfg):
 
 
 def write_progress(path, row):
-    """Append one row to progress.csv (header on first write)."""
+    """Append one row to progress.csv (header on first write).
+
+    A row with columns the file lacks (a run resumed by a newer train.py) rewrites the file once
+    with the union of columns; older rows get empty cells there."""
+    fields = list(row)
+    if path.exists():
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            old = list(reader.fieldnames or [])
+            if set(fields) - set(old):
+                rows = list(reader)
+                fields = old + [k for k in fields if k not in old]
+                with open(path, "w", newline="") as g:
+                    w = csv.DictWriter(g, fieldnames=fields, restval="")
+                    w.writeheader()
+                    w.writerows(rows)
+            else:
+                fields = old
     new = not path.exists()
     with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
         if new:
             w.writeheader()
         w.writerow(row)
