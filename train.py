@@ -437,7 +437,8 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
             stats[k][i] = float(info.get(k, np.nan))
         stats["pos_error"][i], stats["ori_error"][i] = np.mean(pos_err), np.mean(ori_err)
         stats["xy_error"][i] = np.mean(xy_err)
-        stats["xy_success"][i] = float(xy_err[-1] <= xy_threshold) if np.isfinite(xy_err[-1]) else np.nan
+        if np.isfinite(xy_err[-1]) and np.isfinite(xy_threshold):  # envs without xy info log no column
+            stats["xy_success"][i] = float(xy_err[-1] <= xy_threshold)
         stats["score"][i] = score
     return ep, stats, t_env, t_act
 
@@ -665,7 +666,7 @@ def worker(rank, world, cfg, run_path):
 PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "critic_loss", "q_mean",
             "time_epoch", "time_env", "time_act", "time_learn",
             "xy_success", "xy_error", "pos_error")  # test episodes: progress before success_rate moves
-PROGRESS_PRO = ("pos_success", "ori_success", "success", "pos_error", "ori_error")
+PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error")
 
 
 def progress_fields(metrics, cfg):
@@ -688,16 +689,14 @@ def write_progress(path, row):
     if path.exists():
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
-            old = list(reader.fieldnames or [])
-            if set(fields) - set(old):
-                rows = list(reader)
-                fields = old + [k for k in fields if k not in old]
-                with open(path, "w", newline="") as g:
-                    w = csv.DictWriter(g, fieldnames=fields, restval="")
-                    w.writeheader()
-                    w.writerows(rows)
-            else:
-                fields = old
+            old, rows = list(reader.fieldnames or []), list(reader)
+        added = [k for k in fields if k not in old]
+        fields = old + added
+        if added:
+            with open(path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=fields, restval="")
+                w.writeheader()
+                w.writerows(rows)
     new = not path.exists()
     with open(path, "a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, restval="")
