@@ -520,12 +520,14 @@ class CubeTrajectoryEnv(gym.Env):
         pos_err = float(np.linalg.norm(ag[:3] - goal[:3]))
         ori_err = float(quat_angle(goal[3:], self._held[3:])) if self.goal_dim == 7 else float(
             quat_angle(np.array([0.0, 0.0, 0.0, 1.0]), self._held[3:]))
+        xy_err = float(np.linalg.norm(ag[:2] - goal[:2]))
         pos_ok = pos_err <= s.success_threshold
         ori_ok = ori_err <= s.ori_threshold
         info.update(
             is_success=float(pos_ok and (ori_ok or self.goal_dim == 3)),
             pos_error=pos_err,
-            xy_error=float(np.linalg.norm(ag[:2] - goal[:2])),
+            xy_error=xy_err,
+            xy_success=float(xy_err <= s.xy_threshold),  # what r_xy (Eq. 3) rewards
             ori_error=ori_err,
             pos_success=float(pos_ok),
             ori_success=float(ori_ok),

@@ -330,6 +330,7 @@ def test_env_goal_schedule_info_and_time_index():
         assert r == e.unwrapped.compute_reward(ag, goal_before, None)  # reward vs the chosen-for goal
         assert info["pos_error"] == pytest.approx(np.linalg.norm(ag[:3] - goal_before[:3]))
         assert info["xy_error"] == pytest.approx(np.linalg.norm(ag[:2] - goal_before[:2]))
+        assert info["xy_success"] == float(np.linalg.norm(ag[:2] - goal_before[:2]) <= 0.02)
         assert info["ori_error"] == pytest.approx(_env_angle(goal_before[3:], ag[3:]))
         ok = info["pos_error"] <= 0.02 and info["ori_error"] <= 0.384
         assert info["is_success"] == float(ok)

@@ -388,10 +388,9 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
     """Run `n` episodes of T steps; returns (episodes dict for her.ReplayBuffer, stats dict).
 
     episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
-    actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success, mean
-    pos_error / xy_error / ori_error over the steps, last-step xy_success (xy_error <= the env's
-    xy_threshold, the success r_xy of Eq. 3 rewards), score = sum of info['rrc_score'] (else of env
-    rewards).
+    actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success
+    / xy_success (xy error <= xy_threshold, what r_xy of Eq. 3 rewards), mean pos_error / xy_error /
+    ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards).
     With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
     """
     space = env.observation_space
@@ -401,7 +400,6 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
           "g": np.zeros((n, T, gd), np.float32), "actions": np.zeros((n, T, ad), np.float32)}
     keys = ("is_success", "pos_success", "ori_success", "xy_success", "pos_error", "xy_error", "ori_error",
             "score")
-    xy_threshold = getattr(getattr(getattr(env, "unwrapped", env), "settings", None), "xy_threshold", np.nan)
     stats = {k: np.full(n, np.nan) for k in keys}
     t_env = t_act = 0.0
     for i in range(n):
@@ -433,12 +431,10 @@ def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=No
                 raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
                                    "needs fixed-length goal envs (no termination).")
         ep["obs"][i, T], ep["ag"][i, T] = o["observation"], o["achieved_goal"]
-        for k in ("is_success", "pos_success", "ori_success"):
+        for k in ("is_success", "pos_success", "ori_success", "xy_success"):
             stats[k][i] = float(info.get(k, np.nan))
         stats["pos_error"][i], stats["ori_error"][i] = np.mean(pos_err), np.mean(ori_err)
         stats["xy_error"][i] = np.mean(xy_err)
-        if np.isfinite(xy_err[-1]) and np.isfinite(xy_threshold):  # envs without xy info log no column
-            stats["xy_success"][i] = float(xy_err[-1] <= xy_threshold)
         stats["score"][i] = score
     return ep, stats, t_env, t_act
 
@@ -688,11 +684,12 @@ def write_progress(path, row):
     fields = list(row)
     if path.exists():
         with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            old, rows = list(reader.fieldnames or []), list(reader)
+            old = next(csv.reader(f), [])
         added = [k for k in fields if k not in old]
         fields = old + added
         if added:
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
             with open(path, "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=fields, restval="")
                 w.writeheader()
