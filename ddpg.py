@@ -1,33 +1,38 @@
 """DDPG for goal-conditioned tasks (the learner used with HER), plus normalizers and checkpoints.
 
 Paper, section "Learning algorithm" (subsection "Deep Deterministic Policy Gradients") and
-Appendix "Neural network"; FACTS.md section 4; DECISIONS.md (worker sync, clip_return).
+Appendix "Neural network"; the authors' reference code is ddpg_agent_rrc.py, models.py and
+mpi_utils/normalizer.py (Dai's hindsight-experience-replay, extended for the RRC).
 
-Networks (FACTS 4.1): actor pi(s, g) = max_action * tanh(MLP([o_norm, g_norm])) and critic
-Q(s, g, a) = MLP([o_norm, g_norm, a / max_action]), both 3 x 256 ReLU, PyTorch default init.
+Networks (reference models.py): actor pi(s, g) = max_action * tanh(MLP([o_norm, g_norm])) and
+critic Q(s, g, a) = MLP([o_norm, g_norm, a / max_action]), both 3 x 256 ReLU, PyTorch default init.
 
-One minibatch update (FACTS 4.4), with target networks pi', Q' (polyak averages):
+One minibatch update (reference ddpg_agent_rrc.py `_update_network`), with target networks pi', Q'
+(polyak averages):
 
     y   = clamp(r + gamma * Q'(s', g, pi'(s', g)), low / (1 - gamma), high / (1 - gamma))
     L_c = mean (Q(s, g, a) - y)^2                                  (critic loss)
     L_a = -mean Q(s, g, pi(s, g)) + action_l2 * mean (pi(s, g) / max_action)^2   (actor loss)
 
-where (low, high) are the env's per-step reward bounds (DECISIONS clip_return row: e.g. paper
-position task low = -1 - 20 * 0.0675, high = 0), no terminal masking (the episode is a time limit),
-and g_{t+1} = g_t (paper, "Goal trajectories"). Order: actor backward -> (grad sync) -> actor Adam
-step, then critic backward -> (grad sync) -> critic Adam step; the actor loss sees the critic from
-before this minibatch's critic step. Targets are soft-updated once per cycle (FACTS 4.5):
+where (low, high) are the env's per-step reward bounds (e.g. paper position task low = -1 - 20 *
+0.0675, high = 0; the reference code clamps to a hand-set -50 per sparse term instead, see the
+README's "Deviations from the reference code" table, row clip_return), no terminal masking (the
+episode is a time limit), and g_{t+1} = g_t (paper, "Goal trajectories"). Order: actor backward ->
+(grad sync) -> actor Adam step, then critic backward -> (grad sync) -> critic Adam step; the actor
+loss sees the critic from before this minibatch's critic step. Targets are soft-updated once per
+cycle (after the cycle's minibatches, as the reference code):
 
     theta' <- polyak * theta' + (1 - polyak) * theta,   polyak = 0.95.
 
-Exploration (FACTS 4.6): a = clip(pi(s, g) + noise_eps * max_action * N(0, I)), then with
-probability random_eps the whole action is replaced by U(-max_action, max_action).
+Exploration (reference `_select_actions`): a = clip(pi(s, g) + noise_eps * max_action * N(0, I)),
+then with probability random_eps the whole action is replaced by U(-max_action, max_action).
 
 Workers (torch.distributed, any backend; gloo on CPU) start identical (broadcast_from_rank0) and
 stay identical: cfg.sync = "params" averages the parameters after every update (the paper's
 "weights are synchronized by averaging"), "grads" averages the gradients before each Adam step
-(what the reference code does, up to a sum instead of a mean). Normalizer statistics are averaged
-across workers in Normalizer.recompute_stats(). Everything is a no-op in a single process.
+(what the reference code does, up to a sum instead of a mean; README deviations table, row worker
+sync). Normalizer statistics are averaged across workers in Normalizer.recompute_stats(). Everything
+is a no-op in a single process.
 
 Run `python ddpg.py --benchmark` to print update speed at batch 256 with the paper's networks.
 """
@@ -37,12 +42,10 @@ import copy
 import dataclasses
 import json
 import os
-import pickle
 import sys
 import tempfile
 import time
 import warnings
-import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,8 +56,8 @@ from torch import nn
 FORMAT = "ddpg-her-v1"
 
 
-class CheckpointError(Exception):
-    """A checkpoint file is missing, unreadable, or not a ddpg-her-v1 checkpoint."""
+class UsageError(Exception):
+    """A user mistake: one sentence naming the problem and the fix; CLIs print it and exit 2."""
 
 
 def _distributed():
@@ -63,13 +66,13 @@ def _distributed():
 
 
 # ------------------------------------------------------------------------------------------------
-# Normalizer (FACTS 4.2)
+# Normalizer (reference mpi_utils/normalizer.py)
 # ------------------------------------------------------------------------------------------------
 class Normalizer:
     """Running mean / std normalizer: normalize(v) = clip((clip(v, +-clip_obs) - mean) / std, +-clip_range).
 
-    Statistics (FACTS 4.2): total_sum and total_sumsq start at 0, total_count at 1 (per dimension,
-    a count VECTOR so that kt.py can carry a teacher's statistics for some dimensions only).
+    Statistics (as the reference normalizer.py): total_sum and total_sumsq start at 0, total_count at 1
+    (per dimension, a count VECTOR so that kt.py can carry a teacher's statistics for some dimensions only).
     update(x) accumulates local sums of clipped x; recompute_stats() averages the local sums over
     workers (all-reduce SUM / world_size when torch.distributed is initialised), adds them to the
     totals and sets
@@ -114,7 +117,8 @@ class Normalizer:
         self.total_sumsq += local[1]
         self.total_count += local[2]
         self.mean = self.total_sum / self.total_count
-        self.std = np.sqrt(np.maximum(self.eps ** 2, self.total_sumsq / self.total_count - np.square(self.mean)))
+        self.std = np.sqrt(np.maximum(self.eps ** 2,
+                                      self.total_sumsq / self.total_count - np.square(self.mean)))
         self._mean32 = self.mean.astype(np.float32)
         self._std32 = self.std.astype(np.float32)
 
@@ -129,7 +133,8 @@ class Normalizer:
                 "count": self.total_count.copy(), "mean": self.mean.copy(), "std": self.std.copy(),
                 "local_sum": self.local_sum.copy(), "local_sumsq": self.local_sumsq.copy(),
                 "local_count": self.local_count.copy(),
-                "eps": float(self.eps), "clip_range": float(self.clip_range), "clip_obs": float(self.clip_obs)}
+                "eps": float(self.eps), "clip_range": float(self.clip_range),
+                "clip_obs": float(self.clip_obs)}
 
     def load_state_dict(self, d):
         """Load a state_dict() (numpy arrays, tensors or lists); mean / std are recomputed from the sums."""
@@ -139,25 +144,29 @@ class Normalizer:
 
         for k in ("sum", "sumsq", "count"):
             if k not in d:
-                raise CheckpointError(f"normalizer state lacks '{k}'; load a state written by Normalizer.state_dict().")
+                raise UsageError(f"normalizer state lacks '{k}'; load a state written by "
+                                 "Normalizer.state_dict().")
         if np.asarray(d["sum"]).size != self.size:
-            raise CheckpointError(f"normalizer state has {np.asarray(d['sum']).size} dimensions but this "
+            raise UsageError(f"normalizer state has {np.asarray(d['sum']).size} dimensions but this "
                                   f"normalizer has {self.size}; use a checkpoint for the same task.")
-        self.total_sum, self.total_sumsq, self.total_count = arr("sum", None), arr("sumsq", None), arr("count", None)
+        self.total_sum, self.total_sumsq, self.total_count = (arr("sum", None), arr("sumsq", None),
+                                                              arr("count", None))
         zeros = np.zeros(self.size)
-        self.local_sum, self.local_sumsq, self.local_count = (arr("local_sum", zeros), arr("local_sumsq", zeros),
+        self.local_sum, self.local_sumsq, self.local_count = (arr("local_sum", zeros),
+                                                              arr("local_sumsq", zeros),
                                                               arr("local_count", zeros))
         self.eps = float(d.get("eps", self.eps))
         self.clip_range = float(d.get("clip_range", self.clip_range))
         self.clip_obs = float(d.get("clip_obs", self.clip_obs))
         self.mean = self.total_sum / self.total_count
-        self.std = np.sqrt(np.maximum(self.eps ** 2, self.total_sumsq / self.total_count - np.square(self.mean)))
+        self.std = np.sqrt(np.maximum(self.eps ** 2,
+                                      self.total_sumsq / self.total_count - np.square(self.mean)))
         self._mean32 = self.mean.astype(np.float32)
         self._std32 = self.std.astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------------
-# Networks (FACTS 4.1)
+# Networks (reference models.py)
 # ------------------------------------------------------------------------------------------------
 def _mlp(n_in, n_out, hidden=256, layers=3):
     """Linear(n_in, h), ReLU, [Linear(h, h), ReLU] * (layers - 1), Linear(h, n_out)."""
@@ -200,7 +209,7 @@ class Critic(nn.Module):
 # ------------------------------------------------------------------------------------------------
 @dataclass
 class DDPGConfig:
-    """DDPG settings; defaults are the paper's (Appendix "Hyper-parameter") and FACTS 4.3."""
+    """DDPG settings; defaults are the paper's (Appendix "Hyper-parameter") and the reference arguments.py."""
 
     gamma: float = 0.98
     """discount factor"""
@@ -234,7 +243,7 @@ class DDPG:
     """DDPG agent for goal-conditioned tasks (see the module docstring for the math).
 
     reward_bounds: (low, high) per-step reward bounds; the target is clamped to
-    [low / (1 - gamma), high / (1 - gamma)] (DECISIONS clip_return); None = no clamp.
+    [low / (1 - gamma), high / (1 - gamma)] (README deviations table, row clip_return); None = no clamp.
     """
 
     def __init__(self, obs_dim, goal_dim, act_dim, max_action, cfg=None, reward_bounds=None):
@@ -256,27 +265,30 @@ class DDPG:
         self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=c.lr_critic)
         self.o_norm = Normalizer(obs_dim, c.norm_eps, c.clip_range, c.clip_obs)
         self.g_norm = Normalizer(goal_dim, c.norm_eps, c.clip_range, c.clip_obs)
-        self.reward_bounds = None if reward_bounds is None else (float(reward_bounds[0]), float(reward_bounds[1]))
+        self.reward_bounds = (None if reward_bounds is None
+                              else (float(reward_bounds[0]), float(reward_bounds[1])))
         if self.reward_bounds is None:
             self.clip_return = (-float("inf"), float("inf"))
         else:
-            self.clip_return = (self.reward_bounds[0] / (1.0 - c.gamma), self.reward_bounds[1] / (1.0 - c.gamma))
+            self.clip_return = (self.reward_bounds[0] / (1.0 - c.gamma),
+                                self.reward_bounds[1] / (1.0 - c.gamma))
 
     # -- inputs ----------------------------------------------------------------------------------
     def _inputs(self, obs, g):
         """[o_norm, g_norm] as a float32 tensor [B, obs + goal]."""
-        return torch.from_numpy(np.concatenate([self.o_norm.normalize(obs), self.g_norm.normalize(g)], axis=-1))
+        return torch.from_numpy(np.concatenate([self.o_norm.normalize(obs), self.g_norm.normalize(g)],
+                                               axis=-1))
 
     def _check(self, obs, g):
         obs, g = np.asarray(obs, dtype=np.float32), np.asarray(g, dtype=np.float32)
-        if obs.shape[-1:] != (self.dims["obs"],) or g.shape[-1:] != (self.dims["goal"],) or obs.shape[:-1] != g.shape[:-1]:
+        if (obs.shape[-1:] != (self.dims["obs"],) or g.shape[-1:] != (self.dims["goal"],)
+                or obs.shape[:-1] != g.shape[:-1]):
             raise ValueError(f"act() got obs {obs.shape} and goal {g.shape} but the agent expects "
-                             f"[..., {self.dims['obs']}] and [..., {self.dims['goal']}]; pass matching arrays.")
-        if not (np.isfinite(obs).all() and np.isfinite(g).all()):
-            raise ValueError("act() got an observation or goal containing NaN or inf; check the env's output.")
+                             f"[..., {self.dims['obs']}] and [..., {self.dims['goal']}]; "
+                             "pass matching arrays.")
         return obs, g
 
-    # -- acting (FACTS 4.6) ----------------------------------------------------------------------
+    # -- acting (reference _select_actions) ------------------------------------------------------
     def act(self, obs, g, explore=False, noise_eps=None, random_eps=None, rng=None):
         """Action(s) for obs [., obs_dim], g [., goal_dim] (batched or single), float32 numpy.
 
@@ -300,13 +312,13 @@ class DDPG:
         return a[0] if single else a
 
     def update_normalizer(self, transitions):
-        """o_norm <- obs, g_norm <- (HER-relabelled) g of `transitions`, then recompute_stats() (FACTS 4.2)."""
+        """o_norm <- obs, g_norm <- (HER-relabelled) g of `transitions`, then recompute_stats()."""
         self.o_norm.update(transitions["obs"])
         self.g_norm.update(transitions["g"])
         self.o_norm.recompute_stats()
         self.g_norm.recompute_stats()
 
-    # -- learning (FACTS 4.4) --------------------------------------------------------------------
+    # -- learning (reference _update_network) ----------------------------------------------------
     def update(self, batch):
         """One minibatch update from a HER batch dict (obs, g, actions, obs_next, g_next, r).
 
@@ -340,10 +352,11 @@ class DDPG:
         self.critic_optim.step()
         if c.sync == "params" and _distributed():
             average_parameters(self.actor, self.critic)
-        return {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(), "q_mean": q.detach().mean().item()}
+        return {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
+                "q_mean": q.detach().mean().item()}
 
     def soft_update(self):
-        """theta' <- polyak theta' + (1 - polyak) theta for actor and critic (FACTS 4.5)."""
+        """theta' <- polyak theta' + (1 - polyak) theta for actor and critic (once per cycle)."""
         with torch.no_grad():
             for net, tgt in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
                 tp, sp = list(tgt.parameters()), list(net.parameters())
@@ -354,7 +367,8 @@ class DDPG:
     def state_dict(self):
         """Networks, targets, optimizers and full normalizer states (the checkpoint's learner part)."""
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
+                "actor_target": self.actor_target.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
                 "actor_optim": self.actor_optim.state_dict(), "critic_optim": self.critic_optim.state_dict(),
                 "o_norm": self.o_norm.state_dict(), "g_norm": self.g_norm.state_dict()}
 
@@ -363,11 +377,11 @@ class DDPG:
         missing optimizer states leave fresh optimizers (slim checkpoints)."""
         dims = d.get("dims")
         if dims is not None and {k: int(v) for k, v in dims.items()} != self.dims:
-            raise CheckpointError(f"checkpoint dims {dict(dims)} do not match the agent's {self.dims}; "
+            raise UsageError(f"checkpoint dims {dict(dims)} do not match the agent's {self.dims}; "
                                   "use a checkpoint trained on the same task.")
         for k in ("actor", "critic", "o_norm", "g_norm"):
             if k not in d:
-                raise CheckpointError(f"checkpoint lacks '{k}'; use a checkpoint written by train.py.")
+                raise UsageError(f"checkpoint lacks '{k}'; use a checkpoint written by train.py.")
         try:
             self.actor.load_state_dict(d["actor"])
             self.critic.load_state_dict(d["critic"])
@@ -378,7 +392,7 @@ class DDPG:
             if d.get("critic_optim"):
                 self.critic_optim.load_state_dict(d["critic_optim"])
         except (RuntimeError, KeyError, ValueError) as e:
-            raise CheckpointError(f"checkpoint networks do not fit this agent ({str(e).splitlines()[0]}); "
+            raise UsageError(f"checkpoint networks do not fit this agent ({str(e).splitlines()[0]}); "
                                   "use a checkpoint with the same network sizes.") from None
         self.o_norm.load_state_dict(d["o_norm"])
         self.g_norm.load_state_dict(d["g_norm"])
@@ -421,7 +435,8 @@ def average_gradients(*modules):
 def broadcast_from_rank0(agent):
     """Make every worker start identical: broadcast networks, targets and normalizers from rank 0.
 
-    Call once on every worker after building (and possibly loading) the agent (FACTS 4.9).
+    Call once on every worker after building (and possibly loading) the agent (the reference
+    code's sync_networks).
     """
     if not _distributed():
         return
@@ -444,8 +459,9 @@ def broadcast_from_rank0(agent):
 
 def parameters_fingerprint(agent):
     """All network and target parameters as one float64 numpy vector (for identity checks)."""
-    return torch.cat([p.detach().reshape(-1).double() for m in (agent.actor, agent.critic, agent.actor_target,
-                                                                 agent.critic_target) for p in m.parameters()]).numpy()
+    return torch.cat([p.detach().reshape(-1).double()
+                      for m in (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
+                      for p in m.parameters()]).numpy()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -464,11 +480,19 @@ def _plain(x):
     return x
 
 
-def build_checkpoint(agent, task=None, env_id=None, epoch=0, env_steps=0, config=None, rng=None, metrics=None):
-    """The ddpg-her-v1 checkpoint dict of `agent` (a snapshot: tensors are copied) plus run metadata (CONTRACT.md)."""
+def build_checkpoint(agent, task=None, env_id=None, epoch=0, env_steps=0, config=None, rng=None,
+                     metrics=None):
+    """The ddpg-her-v1 checkpoint dict of `agent` (a snapshot: tensors are copied) plus run metadata.
+
+    Keys: format, task ('position' | 'pro' | None), env_id (a gymnasium id or None), dims
+    {obs, goal, action}, max_action, the agent's state_dict() (actor, critic, targets, optimizers,
+    o_norm, g_norm), epoch, env_steps, config (the run's settings), ddpg_config, metrics and, when
+    given, rng (RNG states for an exact resume). Values are plain Python / tensors (weights-only).
+    """
     ckpt = {"format": FORMAT, "task": task, "env_id": env_id, "dims": dict(agent.dims),
-            "max_action": agent.max_action, **copy.deepcopy(agent.state_dict()), "epoch": int(epoch), "env_steps": int(env_steps),
-            "config": dict(config or {}), "ddpg_config": dataclasses.asdict(agent.cfg), "metrics": dict(metrics or {})}
+            "max_action": agent.max_action, **copy.deepcopy(agent.state_dict()), "epoch": int(epoch),
+            "env_steps": int(env_steps), "config": dict(config or {}),
+            "ddpg_config": dataclasses.asdict(agent.cfg), "metrics": dict(metrics or {})}
     if rng is not None:
         ckpt["rng"] = rng
     return ckpt
@@ -492,26 +516,65 @@ def save_checkpoint(path, ckpt):
         raise
 
 
-def load_checkpoint(path):
-    """Load a ddpg-her-v1 checkpoint (untrusted file: torch.load(weights_only=True)); CheckpointError otherwise."""
-    path = os.fspath(path)
+_DIM_NAMES = {"obs": "observation", "goal": "goal", "action": "action"}
+
+
+def load_checkpoint(path, *, what="checkpoint", task=None, env_id=None, dims=None, max_action=None):
+    """The one checkpoint gate: load a ddpg-her-v1 checkpoint and check it fits the caller.
+
+    path: a file (untrusted: torch.load(weights_only=True)) or an already loaded checkpoint dict.
+    what: how messages name it (e.g. "--teacher"). task: the task name it must have been trained on,
+    or a tuple of accepted names; env_id: likewise for a gymnasium id; dims: required sizes, e.g.
+    {"goal": 3}; max_action: required action bound. Always checked: the format, the keys a Policy
+    needs, and that the first layers of actor and critic take obs + goal (+ action) inputs.
+    Raises UsageError (one sentence: the problem and the fix) when anything does not fit.
+    """
+    name = what if isinstance(path, dict) else f"{what} {os.fspath(path)}"
+    fix = "pass a checkpoint.pt written by train.py"
+    ckpt = path if isinstance(path, dict) else _read_checkpoint(os.fspath(path), name, fix)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise UsageError(f"{name} is not a {FORMAT} checkpoint (found {found!r}); {fix}.")
+    missing = [k for k in ("dims", "max_action", "actor", "critic", "o_norm", "g_norm") if k not in ckpt]
+    if missing:
+        raise UsageError(f"{name} lacks {', '.join(missing)}; {fix}.")
+    for key, want in (("task", task), ("env_id", env_id)):
+        accepted = want if isinstance(want, tuple) else (want,)
+        if want is not None and ckpt.get(key) not in accepted:
+            trained_on = ckpt.get("env_id") or ckpt.get("task")
+            raise UsageError(f"{name} was trained on {trained_on!r}, "
+                             f"not on {' or '.join(map(repr, accepted))}; "
+                             f"pass a checkpoint trained with --{key.replace('_', '-')} {accepted[0]}.")
+    have = ckpt["dims"] if isinstance(ckpt["dims"], dict) else {}
+    for key, need in {"obs": None, "goal": None, "action": None, **(dims or {})}.items():
+        got = have.get(key)
+        if not isinstance(got, int) or (need is not None and got != need):
+            raise UsageError(f"{name} has a {got}-D {_DIM_NAMES[key]}"
+                             f"{f' but {need}-D is needed' if need else ''}; "
+                             f"pass a checkpoint trained with the same {_DIM_NAMES[key]} layout.")
+    if max_action is not None and not np.isclose(float(ckpt["max_action"]), float(max_action)):
+        raise UsageError(f"{name} has max_action {ckpt['max_action']} but {max_action} is needed; pass a "
+                         "checkpoint trained with the same action bounds.")
+    for net, n_in in (("actor", have["obs"] + have["goal"]),
+                      ("critic", have["obs"] + have["goal"] + have["action"])):
+        w = ckpt[net].get("net.0.weight") if isinstance(ckpt[net], dict) else None
+        if tuple(getattr(w, "shape", ()))[1:] != (n_in,):
+            raise UsageError(f"{name}: its {net}'s first layer does not take the {n_in} inputs its dims "
+                             f"say; {fix}.")
+    return ckpt
+
+
+def _read_checkpoint(path, name, fix):
+    """torch.load(weights_only=True) of an untrusted file; every failure becomes a UsageError."""
     if not os.path.isfile(path):
-        raise CheckpointError(f"checkpoint {path} does not exist; pass the path of a checkpoint.pt written by train.py.")
+        raise UsageError(f"{name} does not exist; {fix}.")
     try:
         with warnings.catch_warnings():  # e.g. "pickle protocol 4" notes about foreign files
             warnings.simplefilter("ignore")
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, TypeError, AttributeError,
-            KeyError, IndexError, zipfile.BadZipFile) as e:  # foreign pickles, truncated or corrupted files
-        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}: truncated, corrupted or not a "
-                              "weights-only torch file); pass a checkpoint.pt written by train.py.") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise CheckpointError(f"{path} is not a {FORMAT} checkpoint (found {found!r}); pass a checkpoint.pt written by train.py.")
-    missing = [k for k in ("dims", "max_action", "actor", "critic", "o_norm", "g_norm") if k not in ckpt]
-    if missing:
-        raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}; pass a complete checkpoint written by train.py.")
-    return ckpt
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - foreign pickles, truncated or corrupted files fail in many ways
+        raise UsageError(f"{name} is unreadable ({type(e).__name__}: truncated, corrupted or not a "
+                         f"weights-only torch file); {fix}.") from None
 
 
 def slim_checkpoint(ckpt):
@@ -523,35 +586,35 @@ def slim_checkpoint(ckpt):
 class Policy:
     """Deterministic actor plus normalizers: Policy(obs_dict) -> action (evaluate.py, kt.py teachers)."""
 
-    def __init__(self, actor, o_norm, g_norm, dims, max_action, task=None):
+    def __init__(self, actor, o_norm, g_norm, dims, max_action):
         self.actor, self.o_norm, self.g_norm = actor.eval(), o_norm, g_norm
-        self.dims, self.max_action, self.task = dims, float(max_action), task
+        self.dims, self.max_action = dims, float(max_action)
 
     @classmethod
     def from_checkpoint(cls, ckpt):
-        """Build from a checkpoint dict or a path to one."""
-        if not isinstance(ckpt, dict):
-            ckpt = load_checkpoint(ckpt)
+        """Build from a checkpoint dict or a path to one (checked by load_checkpoint)."""
+        ckpt = load_checkpoint(ckpt)
         dims = {k: int(v) for k, v in ckpt["dims"].items()}
-        hidden = int(ckpt.get("ddpg_config", {}).get("hidden", 256))
+        hidden = int(ckpt.get("ddpg_config", {}).get("hidden", DDPGConfig.hidden))
         actor = Actor(dims["obs"], dims["goal"], dims["action"], ckpt["max_action"], hidden)
         try:
             actor.load_state_dict(ckpt["actor"])
         except RuntimeError as e:
-            raise CheckpointError(f"checkpoint actor does not fit its dims ({str(e).splitlines()[0]}); "
-                                  "pass a checkpoint written by train.py.") from None
+            raise UsageError(f"checkpoint actor does not fit its dims ({str(e).splitlines()[0]}); "
+                             "pass a checkpoint written by train.py.") from None
         for p in actor.parameters():
             p.requires_grad_(False)
         o_norm, g_norm = Normalizer(dims["obs"]), Normalizer(dims["goal"])
         o_norm.load_state_dict(ckpt["o_norm"])
         g_norm.load_state_dict(ckpt["g_norm"])
-        return cls(actor, o_norm, g_norm, dims, ckpt["max_action"], ckpt.get("task"))
+        return cls(actor, o_norm, g_norm, dims, ckpt["max_action"])
 
     def act(self, obs, g):
         """Deterministic pi(obs, g) for obs [., obs], g [., goal] numpy -> float32 action(s)."""
         obs, g = np.asarray(obs, dtype=np.float32), np.asarray(g, dtype=np.float32)
         if obs.shape[-1:] != (self.dims["obs"],) or g.shape[-1:] != (self.dims["goal"],):
-            raise ValueError(f"policy got obs {obs.shape} and goal {g.shape} but expects [..., {self.dims['obs']}] "
+            raise ValueError(f"policy got obs {obs.shape} and goal {g.shape} but expects "
+                             f"[..., {self.dims['obs']}] "
                              f"and [..., {self.dims['goal']}]; use a policy trained for this task.")
         x = np.concatenate([self.o_norm.normalize(obs), self.g_norm.normalize(g)], axis=-1)
         with torch.no_grad():
@@ -565,42 +628,60 @@ class Policy:
 # ------------------------------------------------------------------------------------------------
 # Benchmark
 # ------------------------------------------------------------------------------------------------
-def benchmark(n=300, batch_size=256, obs_dim=41, goal_dim=3, act_dim=9, seed=0):
+# the paper's position task: observation, goal and action sizes, max torque (Nm), reward bounds
+BENCH_DIMS, BENCH_MAX_ACTION, BENCH_REWARD_BOUNDS = (41, 3, 9), 0.397, (-2.35, 0.0)
+BENCH_T = 90  # agent steps per training episode
+
+
+def _bench_agent(cfg):
+    return DDPG(*BENCH_DIMS, BENCH_MAX_ACTION, cfg, reward_bounds=BENCH_REWARD_BOUNDS)
+
+
+def _bench_batch(rng, n, leading=()):
+    """Random obs, goals, actions (and next obs, rewards when leading == ()) of the benchmark dims."""
+    obs_dim, goal_dim, act_dim = BENCH_DIMS
+    m = BENCH_MAX_ACTION
+    return {"obs": rng.standard_normal((n, *leading, obs_dim), np.float32),
+            "g": rng.standard_normal((n, *leading, goal_dim), np.float32),
+            "actions": rng.uniform(-m, m, (n, *leading, act_dim)).astype(np.float32),
+            "obs_next": rng.standard_normal((n, obs_dim), np.float32), "r": -np.ones(n, np.float32)}
+
+
+def benchmark(n=300, batch_size=256, seed=0):
     """Updates per second at batch 256 with the paper's networks (one thread), with and without
     HER sampling from a full-size buffer slice."""
     import her
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    agent = DDPG(obs_dim, goal_dim, act_dim, 0.397, DDPGConfig(batch_size=batch_size), reward_bounds=(-2.35, 0.0))
-    T = 90
-    buf = her.ReplayBuffer(T, obs_dim, goal_dim, act_dim, size=200 * T, rng=rng)
-    buf.store({"obs": rng.standard_normal((200, T + 1, obs_dim)), "ag": rng.standard_normal((200, T + 1, goal_dim)),
-               "g": rng.standard_normal((200, T, goal_dim)), "actions": rng.uniform(-0.397, 0.397, (200, T, act_dim))})
+    agent = _bench_agent(DDPGConfig(batch_size=batch_size))
+    obs_dim, goal_dim, act_dim = BENCH_DIMS
+    buf = her.ReplayBuffer(BENCH_T, obs_dim, goal_dim, act_dim, size=200 * BENCH_T, rng=rng)
+    ep = _bench_batch(rng, 200, (BENCH_T,))
+    buf.store({"obs": rng.standard_normal((200, BENCH_T + 1, obs_dim)),
+               "ag": rng.standard_normal((200, BENCH_T + 1, goal_dim)), "g": ep["g"],
+               "actions": ep["actions"]})
     mask = np.array([True, True, False])
 
     def reward_fn(ag, g, info):
         return -(np.linalg.norm(ag[..., :2] - g[..., :2], axis=-1) > 0.02).astype(np.float32)
 
-    batch = buf.sample(batch_size, 0.8, mask, 30, reward_fn)
-    for _ in range(20):
-        agent.update(batch)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        agent.update(batch)
-    upd = n / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        agent.update(buf.sample(batch_size, 0.8, mask, 30, reward_fn))
-    upd_her = n / (time.perf_counter() - t0)
-    obs = rng.standard_normal((1, obs_dim)).astype(np.float32)
-    g = rng.standard_normal((1, goal_dim)).astype(np.float32)
-    t0 = time.perf_counter()
-    for _ in range(2000):
-        agent.act(obs[0], g[0], explore=True, rng=rng)
-    act_s = 2000 / (time.perf_counter() - t0)
-    return {"threads": torch.get_num_threads(), "batch_size": batch_size, "updates_per_s": round(upd, 1),
-            "updates_per_s_with_her_sampling": round(upd_her, 1), "single_act_per_s": round(act_s, 1)}
+    def her_batch():
+        return buf.sample(batch_size, 0.8, mask, 30, reward_fn)
+
+    def per_second(fn, reps):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        return round(reps / (time.perf_counter() - t0), 1)
+
+    batch = her_batch()
+    per_second(lambda: agent.update(batch), 20)  # warm-up
+    obs, g = rng.standard_normal(obs_dim).astype(np.float32), rng.standard_normal(goal_dim).astype(np.float32)
+    return {"threads": torch.get_num_threads(), "batch_size": batch_size,
+            "updates_per_s": per_second(lambda: agent.update(batch), n),
+            "updates_per_s_with_her_sampling": per_second(lambda: agent.update(her_batch()), n),
+            "single_act_per_s": per_second(lambda: agent.act(obs, g, explore=True, rng=rng), 2000)}
 
 
 def _benchmark_worker(rank, world, init_file, n, out_file):
@@ -608,14 +689,11 @@ def _benchmark_worker(rank, world, init_file, n, out_file):
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     try:
-        rng = np.random.default_rng(rank)
-        b = {"obs": rng.standard_normal((256, 41), np.float32), "g": rng.standard_normal((256, 3), np.float32),
-             "actions": rng.uniform(-0.397, 0.397, (256, 9)).astype(np.float32),
-             "obs_next": rng.standard_normal((256, 41), np.float32), "r": -np.ones(256, np.float32)}
+        b = _bench_batch(np.random.default_rng(rank), 256)
         b["g_next"] = b["g"]
         res = {}
         for sync in ("params", "grads"):
-            agent = DDPG(41, 3, 9, 0.397, DDPGConfig(sync=sync), reward_bounds=(-2.35, 0.0))
+            agent = _bench_agent(DDPGConfig(sync=sync))
             broadcast_from_rank0(agent)
             for _ in range(10):
                 agent.update(b)
@@ -645,8 +723,10 @@ def benchmark_sync(world=2, n=200):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description="DDPG learner for HER (import it). --benchmark prints update speed.")
-    p.add_argument("--benchmark", action="store_true", help="print updates/s at batch 256, paper networks, 1 thread")
+    p = argparse.ArgumentParser(description="DDPG learner for HER (import it). "
+                                "--benchmark prints update speed.")
+    p.add_argument("--benchmark", action="store_true",
+                   help="print updates/s at batch 256, paper networks, 1 thread")
     p.add_argument("--updates", type=int, default=300, help="number of timed updates for --benchmark")
     p.add_argument("--workers", type=int, default=1,
                    help="with --benchmark: also time N local gloo workers syncing params / grads")
@@ -656,7 +736,7 @@ def main(argv=None):
     if args.slim:
         try:
             save_checkpoint(args.slim[1], slim_checkpoint(load_checkpoint(args.slim[0])))
-        except CheckpointError as e:
+        except UsageError as e:
             print(f"ddpg.py: error: {e}", file=sys.stderr)
             return 2
         print(f"wrote {args.slim[1]} ({os.path.getsize(args.slim[1]) / 1e6:.1f} MB)")

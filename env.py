@@ -1,20 +1,35 @@
-"""TriFingerPro cube tasks on the official ``trifinger-simulation`` physics, fast and bit-faithful.
+"""TriFingerPro cube tasks of the paper on the official ``trifinger-simulation`` physics.
 
-Two goal-conditioned tasks of the paper (Methods, "Environment"):
+Read top to bottom: the task (this docstring, the constants, EnvSettings), the goal / reward / cost
+math, the gymnasium env (its API first, world building and stepping after), the geometry of the
+"fast" training physics, and the benchmark / physics-comparison command line at the bottom.
+
+Tasks (paper, Methods "Environment"); ``env.make(task, **settings)`` builds one:
 
 * ``position``: "Move Cube on Trajectory" (RRC 2021). Goal g = cube position (x, y, z); G = 3.
 * ``pro``: "Move Cube on Trajectory Pro". Goal g = (x, y, z, qx, qy, qz, qw); G = 7.
 
 One agent step applies one torque action a in [-0.397, 0.397]^9 (Nm) for ``step_size`` = 50
-simulator steps of 1 ms (20 Hz control over 1 kHz physics). The world is built with direct pybullet
-calls in exactly the order of the official ``TriFingerPlatform`` (trifingerpro URDF, table,
-containment, ColoredCubeV2), and every 1 ms substep runs the official ``SimFinger`` torque safety
-check in the same floating-point order:
+simulator steps of 1 ms (20 Hz control over 1 kHz physics). A training episode has 90 agent steps
+with a new goal every 30; an RRC evaluation episode (``mode="rrc"``) has 2,400 agent steps
+(120,000 simulator steps) with goals starting at t = 0, 30000, 40000, ..., 110000.
 
-    tau = clip(a, +-0.396);  tau -= k_d * dq  (in place, float32);  tau = clip(tau, +-0.396)
+Rewards, from the achieved goal ag AFTER the action and the goal g the action was chosen for:
 
-so trajectories are bit-identical to ``TriFingerPlatform(camera_delay_steps=0)`` (test_all.py checks
-this). The observation is built once per agent step, not at every substep.
+    r_xy  = -[ ||ag_xy - g_xy|| > xy_threshold ]                                   (Eq. 3)
+    r_z   = -a |g_z - ag_z| if g_z > ag_z  else  -(a/2) |g_z - ag_z|,  a = 20       (Eq. 4)
+    r_ori = -[ angle(g_q^-1 ag_q) > ori_threshold ]                               (Eq. 5)
+    r_dis = -||ag_xyz - g_xyz||                                                   (Eq. 6)
+
+reward="paper" (and "xyz_z", the same formula with z relabelled by HER too) is r_xy + r_z;
+"sparse" is -[||ag_xyz - g_xyz|| > 2 cm]; "dis" is r_dis; the pro task adds r_ori to each.
+
+RRC evaluation cost per 1 kHz step, as ``move_cube_on_trajectory.evaluate_state`` (Eq. 1):
+
+    c = (||e_xy|| / (2 * 0.195) + |e_z| / 0.1) / 2,   info["rrc_score"] = -sum of c over the step
+
+and for pro also the RRC 2020 pose cost (c + angle / pi) / 2 of ``move_cube.evaluate_state(..., 4)``
+(Eq. 2 as the official code computes it), info["rrc2020_score"].
 
 Time-index semantics (RRC): reset() performs one zero-torque substep with index t = 0; after agent
 step k the time index is t = 50 k. The robot part of an observation is the joint state *before* the
@@ -22,26 +37,42 @@ last substep (1 ms stale, as ``get_robot_observation(t)``) and the torque applie
 The cube pose is the exact simulator pose sampled by an emulated 10 fps camera at substeps
 t = 0, 100, 200, ... (before that substep's physics step) and held in between, with no delay.
 
-Rewards (all from the achieved goal AFTER the action, see DECISIONS.md):
+Physics (``EnvSettings.physics`` and ``.robot``):
 
-    r_xy  = -[ ||ag_xy - g_xy|| > xy_threshold ]                                   (Eq. 3)
-    r_z   = -a |g_z - ag_z| if g_z > ag_z  else  -(a/2) |g_z - ag_z|,  a = 20       (Eq. 4)
-    r_ori = -[ angle(g_q^-1 ag_q) > ori_threshold ]                               (Eq. 5)
-    r_dis = -||ag_xyz - g_xyz||                                                   (Eq. 6)
+* ``physics="official"`` (default): the world is built with direct pybullet calls in exactly the order
+  of the official ``TriFingerPlatform`` (trifingerpro URDF, table, containment, ColoredCubeV2), and
+  every 1 ms substep runs the official ``SimFinger`` torque safety check in the same float32 order:
 
-RRC evaluation cost per 1 kHz step (Eq. 1): c = (||e_xy|| / (2 * 0.195) + |e_z| / 0.1) / 2.
+      tau = clip(a, +-0.396);  tau -= k_d * dq  (in place, float32);  tau = clip(tau, +-0.396)
+
+  so trajectories are bit-identical to ``TriFingerPlatform(camera_delay_steps=0)`` (test_all.py
+  checks this). The observation is built once per agent step, not at every substep.
+* ``physics="fast"`` (for training) changes collision geometry only: each finger link collides with a
+  reduced convex hull of its official mesh (24-32 vertices instead of 212-577, at most 1.5 mm smaller
+  for the lower links and tips, under 3 mm for the others) and the concave containment trimesh
+  becomes a ring of convex pieces; masses, inertias, friction, joint limits, self-collision and the
+  official ``changeDynamics`` calls are unchanged.
+* ``robot="rrc2021"`` gives the fingertips the 2021 robot_properties_fingers inertial (0.031 kg at
+  the tip origin; 2.0.2 has 0.0092 kg).
+
+Where this env differs from the authors' code, see the README's "Deviations from the reference
+code" table.
 """
 
 import argparse
 import bisect
 import contextlib
+import functools
+import hashlib
 import importlib.util
 import itertools
 import json
 import math
 import os
 import pathlib
+import re
 import sys
+import tempfile
 import time
 import typing
 from dataclasses import dataclass, fields
@@ -50,6 +81,9 @@ import gymnasium as gym
 import numpy as np
 import pybullet as p
 import pybullet_data
+from scipy import stats
+from scipy.optimize import nnls
+from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 # --------------------------------------------------------------------------------------------------
@@ -69,7 +103,15 @@ FINGER_URDF = str(_RPF_DIR / "urdf" / "pro" / "trifingerpro.urdf")
 CONTAINMENT_STL = str(_RPF_DIR / "meshes" / "object_containment_sim.stl")
 CUBE_URDF = str(_TS_DIR / "data" / "cube_v2" / "cube_v2.urdf")
 
+TASKS = ("position", "pro")
+REWARDS = ("paper", "xyz_z", "sparse", "dis")
+PHYSICS_CHOICES = ("official", "fast")
+ROBOT_CHOICES = ("current", "rrc2021")
+
+# robot (trifingerpro URDF, SimFinger, trifingerpro_limits)
 JOINTS = [2, 4, 6, 9, 11, 13, 16, 18, 20]  # upper/middle/lower link of fingers 0, 120, 240
+FINGER_LINKS = {"upper": 2, "middle": 4, "lower": 6, "tip": 7}  # link indices of finger 0
+TIP_LINKS = [7, 14, 21]
 ACTION_MAX = 0.397  # trifingerpro_limits.max_torque_Nm (action space bound)
 MAX_MOTOR_TORQUE = 0.396  # SimFinger.max_motor_torque (applied clip)
 SAFETY_KD = np.array([0.08, 0.08, 0.04] * 3)  # SimFinger.safety_kd
@@ -78,30 +120,62 @@ Q_INIT = np.array([0.0, 0.9, -1.7] * 3, dtype=np.float32)  # trifingerpro_limits
 Q_LOW = np.array([-0.33, 0.0, -2.7] * 3, dtype=np.float32)
 Q_HIGH = np.array([1.0, 1.57, 0.0] * 3, dtype=np.float32)
 MAX_VELOCITY = 10.0
+# SimFinger's changeDynamics values of every finger link (with maxJointVelocity=10,
+# contactStiffness=0.1, contactDamping=0.05); domain randomization scales these 7
+FINGER_DYNAMICS = {"restitution": 0.8, "jointDamping": 0.0, "lateralFriction": 0.1, "spinningFriction": 0.1,
+                   "rollingFriction": 0.1, "linearDamping": 0.5, "angularDamping": 0.5}
+
+# world (TriFingerPlatform)
+SIM_DT = 0.001  # s: one simulator step (1 kHz)
+STEP_SIZE = 50  # simulator steps per agent step (20 Hz control)
+GRAVITY = (0, 0, -9.81)
+TABLE_HALF_EXTENTS = (0.38, 0.38, 0.005)
 TABLE_RGBA = (53.0 / 255.0, 58.0 / 255.0, 50.0 / 255.0, 1.0)
 CONTAINMENT_RGBA = tuple(((0x8F8D95 >> s) & 0xFF) / 0xFF for s in (16, 8, 0)) + (1.0,)
+CAMERA_INTERVAL = 100  # substeps between camera frames (10 fps at 1 kHz)
+IDENTITY_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
 
+# cube and goals (move_cube, move_cube_on_trajectory)
 CUBE_WIDTH = 0.065  # move_cube._CUBE_WIDTH
 CUBE_MASS = 0.094  # cube_v2.urdf
-ARENA_RADIUS = 0.195  # move_cube._ARENA_RADIUS
+ARENA_RADIUS = 0.195  # move_cube._ARENA_RADIUS (d_r of Eq. 1)
 CUBE_3D_RADIUS = CUBE_WIDTH * np.sqrt(3) / 2
 GOAL_XY_RADIUS = ARENA_RADIUS - CUBE_3D_RADIUS  # 0.138708 m
 MIN_HEIGHT = CUBE_WIDTH / 2  # 0.0325
-MAX_HEIGHT = 0.1
-CAMERA_INTERVAL = 100  # substeps between camera frames (10 fps at 1 kHz)
-
+MAX_HEIGHT = 0.1  # d_h of Eq. 1
 RRC_EPISODE_LENGTH = 120_000  # move_cube_on_trajectory.EPISODE_LENGTH
 RRC_FIRST_GOAL_DURATION = 30_000
 RRC_GOAL_DURATION = 10_000
+# The official RRC 2021 start: move_cube_on_trajectory.INITIAL_CUBE_POSITION = (0, 0, 0.0325), a python
+# float, as the official scorer replay_action_log.py and gym CubeTrajectoryEnv pass it to
+# TriFingerPlatform. (TriFingerPlatform() without a pose uses float32(0.0325), 1.2e-9 m lower, and a
+# zero-torque RRC episode then diverges chaotically from the scorer's: test_all.py shows both.)
 RRC_INITIAL_CUBE_POSITION = (0.0, 0.0, CUBE_WIDTH / 2)
 
-OBS_DIM = 41
-OBS_Z_INDEX = 29  # cube z in the observation vector (FACTS 1.6)
+OBS_DIM = 41  # q, dq, torque (9 each), cube pose (7), its last change (7): authors' code
 
-# dtype of the applied torque. The official SimFinger damps a float32 action in place, so the
-# applied torque is rounded to float32 at every substep; tests flip this to float64 to show that
-# the bit-identity check is sensitive (it must then fail).
-_TORQUE_DTYPE = np.float32
+# training start and domain randomization (authors' code)
+START_XY_SD, START_XY_MAX = 0.1, 0.1  # cube xy ~ clip(N(0, 0.1), +-0.1) m; yaw = 2 atan(N(0, 1))
+DR_CUBE_SCALE = (0.95, 1.025)  # cube width factor, per episode
+DR_PARAM_SCALE = (0.9, 1.1)  # factor on link masses and FINGER_DYNAMICS, per episode
+DR_LINK_MASSES = np.array([0.26, 0.25, 0.021])  # kg: upper, middle, lower link before the factor
+DR_CUBE_MASS_SCALE = (0.75, 1.25)  # factor on CUBE_MASS, per episode
+DR_TIME_STEP = (0.0009, 0.0012)  # s: simulator step, per agent step
+DR_ACTION_NOISE = 0.001  # Nm, uniform, per agent step
+DR_JOINT_NOISE = 0.005  # rad and rad/s, uniform, on q and dq of the observation
+DR_TORQUE_NOISE = 0.01  # Nm, uniform, on the torque of the observation
+DR_CAMERA_POS_NOISE = 0.002  # m, uniform, per camera frame
+DR_CAMERA_ORI_NOISE = 0.1  # rad, uniform ZYX Euler angles, per camera frame
+
+
+def _check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"{name}={value!r} is not supported; use one of {', '.join(map(repr, choices))}.")
+
+
+# --------------------------------------------------------------------------------------------------
+# Settings
+# --------------------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -116,7 +190,7 @@ class EnvSettings:
     """Agent steps per training episode (ignored in mode 'rrc': 2400)."""
     steps_per_goal: int = 30
     """Agent steps during which one training goal is active."""
-    step_size: int = 50
+    step_size: int = STEP_SIZE
     """1 kHz simulator steps per agent step (20 Hz control)."""
     xy_threshold: float = 0.02
     """r_xy threshold in m (paper 2 cm; the reference code used 0.016)."""
@@ -127,19 +201,33 @@ class EnvSettings:
     success_threshold: float = 0.02
     """3-D distance in m for success and for the 'sparse' reward."""
     noisy_reset: bool = True
-    """Training start: cube xy ~ clip(N(0, 0.1), +-0.1), yaw = 2 atan(N(0, 1)) (FACTS 1.4)."""
+    """Training start: cube xy ~ clip(N(0, 0.1), +-0.1), yaw = 2 atan(N(0, 1)) (authors' code)."""
     reset_mode: str = "inplace"
     """'inplace' (reset body states, 0.1 ms) or 'exact' (resetSimulation + rebuild, ~75 ms)."""
     domain_randomization: bool = False
-    """Domain randomization of FACTS 5 (dynamics per episode, noise per step, policy input only)."""
+    """Domain randomization of the authors' code (dynamics per episode, noise per step, policy input only)."""
     pose_every_step: bool = False
     """Read the cube pose at every substep instead of the 10 fps sample-and-hold camera."""
     mode: str = "train"
     """'train' (episode_steps, goal every steps_per_goal) or 'rrc' (RRC 2021 evaluation episode)."""
+    physics: str = "official"
+    """'official' (bit-identical to TriFingerPlatform) or 'fast' (reduced finger-link hulls and a
+    convex containment ring; collision geometry only, for training)."""
+    robot: str = "current"
+    """'current' (robot_properties_fingers 2.0.2) or 'rrc2021' (its 2021 fingertip inertials, 0.031 kg)."""
+
+
+def make(task="position", **settings):
+    """Create the env: ``make(task="pro", reward="sparse", mode="rrc")``. Settings: EnvSettings."""
+    names = {f.name for f in fields(EnvSettings)}
+    bad = sorted(set(settings) - names)
+    if bad:
+        raise ValueError(f"unknown env setting(s) {', '.join(bad)}; valid ones: {', '.join(sorted(names))}.")
+    return CubeTrajectoryEnv(EnvSettings(task=task, **settings))
 
 
 # --------------------------------------------------------------------------------------------------
-# Goal geometry (vectorised over any leading shape)
+# Goals, rewards (Eq. 3-6) and the RRC cost (Eq. 1, 2), vectorised over any leading shape
 # --------------------------------------------------------------------------------------------------
 
 
@@ -162,12 +250,74 @@ def quat_angle(q_goal, q_actual):
     return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
 
 
+def goal_reward(achieved_goal, desired_goal, settings):
+    """Learning reward of achieved goal(s) vs goal(s) of ``settings.task``; any leading shape.
+
+    paper / xyz_z: r_xy (Eq. 3) + r_z (Eq. 4); sparse: -[||e_xyz|| > success_threshold];
+    dis: r_dis (Eq. 6); the pro task adds r_ori (Eq. 5). Returns an array of the batch shape.
+    """
+    s = settings
+    ag = np.asarray(achieved_goal, dtype=np.float64)
+    g = np.asarray(desired_goal, dtype=np.float64)
+    d = ag[..., :3] - g[..., :3]
+    if s.reward in ("paper", "xyz_z"):
+        r_xy = -(np.linalg.norm(d[..., :2], axis=-1) > s.xy_threshold).astype(np.float64)
+        dz = g[..., 2] - ag[..., 2]
+        r_z = np.where(dz > 0, -s.z_scale * np.abs(dz), -(s.z_scale / 2) * np.abs(dz))
+        r = r_xy + r_z
+    elif s.reward == "sparse":
+        r = -(np.linalg.norm(d, axis=-1) > s.success_threshold).astype(np.float64)
+    else:
+        r = -np.linalg.norm(d, axis=-1)
+    if s.task == "pro":
+        r = r - (quat_angle(g[..., 3:7], ag[..., 3:7]) > s.ori_threshold)
+    return r
+
+
+def reward_bounds(settings):
+    """(low, high) of goal_reward over the goal space (the critic's target clamp in ddpg.py)."""
+    s = settings
+    n_ori = 1.0 if s.task == "pro" else 0.0
+    if s.reward in ("paper", "xyz_z"):
+        low = -1.0 - s.z_scale * (MAX_HEIGHT - MIN_HEIGHT)
+    elif s.reward == "sparse":
+        low = -1.0
+    else:
+        low = -float(np.hypot(2 * ARENA_RADIUS, MAX_HEIGHT))
+    return (low - n_ori, 0.0)
+
+
+def relabel_mask(settings):
+    """Goal components HER may relabel: all but z for reward "paper" (paper, "Rewards and HER": the
+    position task relabels xy only; pro relabels xy and the quaternion), else all."""
+    mask = np.ones(3 if settings.task == "position" else 7, dtype=bool)
+    if settings.reward == "paper":
+        mask[2] = False
+    return mask
+
+
 def rrc_position_cost(goal_pos, actual_pos):
     """RRC 2021 cost (Eq. 1): (||e_xy|| / (2 d_r) + |e_z| / d_h) / 2, d_r = 0.195, d_h = 0.1."""
     d = np.asarray(goal_pos, dtype=np.float64) - np.asarray(actual_pos, dtype=np.float64)
     xy = np.linalg.norm(d[..., :2], axis=-1)
     z = np.abs(d[..., 2])
     return (xy / (ARENA_RADIUS * 2) + z / MAX_HEIGHT) / 2
+
+
+def rrc_scores(goals, poses, counts):
+    """Scores of runs of substeps with constant (goal, held camera pose): goals and poses (k, G) and
+    (k, 7), counts (k,) substeps per run. rrc_score = -sum c (Eq. 1, per 1 kHz step, as
+    ``move_cube_on_trajectory.evaluate_state``); for 7-D goals also rrc2020_score = -sum (c + angle/pi)/2
+    (``move_cube.evaluate_state`` difficulty 4), pos_dev = sum ||e_xyz||, ori_dev = sum angle."""
+    cost = rrc_position_cost(goals[:, :3], poses[:, :3])
+    scores = {"rrc_score": -float(np.sum(cost * counts))}
+    if goals.shape[1] == 7:
+        angle = quat_angle(goals[:, 3:], poses[:, 3:])
+        dist = np.linalg.norm(goals[:, :3] - poses[:, :3], axis=-1)
+        scores["rrc2020_score"] = -float(np.sum((cost + angle / np.pi) / 2 * counts))
+        scores["pos_dev"] = float(np.sum(dist * counts))
+        scores["ori_dev"] = float(np.sum(angle * counts))
+    return scores
 
 
 def sample_goal(task, rng):
@@ -194,17 +344,13 @@ def sample_rrc_trajectory(task, rng, goal_duration=None):
     (arrays (3,)) and difficulty-4 poses for 'pro' (arrays (7,)). `goal_duration` (simulator steps)
     replaces the schedule by t = 0, d, 2d, ... (the reference Pro test script used d = 5000).
     """
-    _check_choice("task", task, ("position", "pro"))
+    _check_choice("task", task, TASKS)
     if goal_duration is not None and not 0 < int(goal_duration) <= RRC_EPISODE_LENGTH:
-        raise ValueError(f"goal_duration must be in 1..{RRC_EPISODE_LENGTH} simulator steps, got {goal_duration}.")
+        raise ValueError(f"goal_duration must be in 1..{RRC_EPISODE_LENGTH} simulator steps, "
+                         f"got {goal_duration}.")
     times = ([0] + list(range(RRC_FIRST_GOAL_DURATION, RRC_EPISODE_LENGTH, RRC_GOAL_DURATION))
              if goal_duration is None else list(range(0, RRC_EPISODE_LENGTH, int(goal_duration))))
     return [(t, sample_goal(task, rng)) for t in times]
-
-
-def _check_choice(name, value, choices):
-    if value not in choices:
-        raise ValueError(f"{name}={value!r} is not supported; use one of {', '.join(map(repr, choices))}.")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -217,18 +363,20 @@ class CubeTrajectoryEnv(gym.Env):
 
     observation (41,): joint q (9), dq (9), applied torque (9), cube position (3), quaternion (4),
     change of the cube position (3) and of the raw quaternion (4) since the last camera update
-    (FACTS 1.6). achieved_goal: clean held cube pose (G,). desired_goal: the goal the next action
-    is chosen for (G,).
+    (authors' code). achieved_goal: clean held cube pose (G,). desired_goal: the goal the next action
+    is chosen for (G,). For HER: ``compute_reward``, ``relabel_mask``, ``goal_window`` and the
+    per-step ``reward_bounds``.
     """
 
-    metadata: typing.ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata: typing.ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}  # agent steps/s
 
     def __init__(self, settings=None, render_mode="rgb_array"):
         s = settings if settings is not None else EnvSettings()
-        _check_choice("task", s.task, ("position", "pro"))
-        _check_choice("reward", s.reward, ("paper", "xyz_z", "sparse", "dis"))
+        _check_choice("task", s.task, TASKS)
+        _check_choice("reward", s.reward, REWARDS)
         _check_choice("reset_mode", s.reset_mode, ("inplace", "exact"))
         _check_choice("mode", s.mode, ("train", "rrc"))
+        self._urdf = robot_urdf(s.physics, s.robot)  # checks physics and robot
         if s.step_size < 1 or s.episode_steps < 1 or s.steps_per_goal < 1:
             raise ValueError("step_size, episode_steps and steps_per_goal must be >= 1.")
         self.settings = s
@@ -241,14 +389,8 @@ class CubeTrajectoryEnv(gym.Env):
         else:
             self.max_steps = s.episode_steps
             self.goal_window = s.steps_per_goal
-        # HER: which goal components may be relabelled (paper: z is kept for the position task,
-        # and for pro xy and the quaternion are relabelled)
-        mask = np.ones(self.goal_dim, dtype=bool)
-        if s.reward == "paper":
-            mask[2] = False
-        self.relabel_mask = mask
-        self.reward_bounds = self._reward_bounds()
-
+        self.relabel_mask = relabel_mask(s)
+        self.reward_bounds = reward_bounds(s)
         self.action_space = gym.spaces.Box(-ACTION_MAX, ACTION_MAX, shape=(9,), dtype=np.float32)
         goal_box = gym.spaces.Box(-np.inf, np.inf, shape=(self.goal_dim,), dtype=np.float64)
         self.observation_space = gym.spaces.Dict(
@@ -266,127 +408,6 @@ class CubeTrajectoryEnv(gym.Env):
         self._cube_scale = 1.0
         self.trajectory = None
 
-    # ---------------------------------------------------------------------------- world building
-    def _build(self, cube_pos, cube_orn):
-        """(Re)build the world with the official calls in the official order (SIMULATOR.md 5)."""
-        cid = self._cid
-        if self._built:
-            p.resetSimulation(physicsClientId=cid)
-        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
-        p.setGravity(0, 0, -9.81, physicsClientId=cid)
-        p.setTimeStep(0.001, physicsClientId=cid)
-        p.loadURDF("plane_transparent.urdf", [0, 0, -0.01], physicsClientId=cid)
-        fid = p.loadURDF(
-            fileName=FINGER_URDF,
-            basePosition=(0, 0, 0),
-            baseOrientation=(0, 0, 0, 1),
-            useFixedBase=1,
-            flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_SELF_COLLISION,
-            physicsClientId=cid,
-        )
-        for link in JOINTS:
-            # one call per link with exactly these arguments: pybullet applies the per-link values
-            # of a call that sets maxJointVelocity to the base (quirk kept, SIMULATOR.md 2.4)
-            p.changeDynamics(
-                bodyUniqueId=fid, linkIndex=link, maxJointVelocity=10, restitution=0.8,
-                jointDamping=0.0, lateralFriction=0.1, spinningFriction=0.1, rollingFriction=0.1,
-                linearDamping=0.5, angularDamping=0.5, contactStiffness=0.1, contactDamping=0.05,
-                physicsClientId=cid,
-            )
-        half = (0.38, 0.38, 0.005)
-        col = p.createCollisionShape(shapeType=p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
-        vis = p.createVisualShape(shapeType=p.GEOM_BOX, halfExtents=half, rgbaColor=TABLE_RGBA,
-                                  physicsClientId=cid)
-        table = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
-                                  basePosition=(0, 0, -0.005), baseOrientation=(0, 0, 0, 1),
-                                  baseMass=0, physicsClientId=cid)
-        p.changeDynamics(bodyUniqueId=table, linkIndex=-1, lateralFriction=1, spinningFriction=0.001,
-                         restitution=0, physicsClientId=cid)
-        col = p.createCollisionShape(shapeType=p.GEOM_MESH, fileName=CONTAINMENT_STL,
-                                     flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid)
-        box = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1,
-                                basePosition=[0, 0, 0], baseOrientation=[0, 0, 0, 1],
-                                physicsClientId=cid)
-        p.changeVisualShape(box, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
-        p.setJointMotorControlArray(bodyUniqueId=fid, jointIndices=JOINTS,
-                                    controlMode=p.VELOCITY_CONTROL, targetVelocities=[0] * 9,
-                                    forces=[0] * 9, physicsClientId=cid)
-        for q_sim, j in zip(Q_SIMFINGER, JOINTS):  # SimFinger's own initial position
-            p.resetJointState(fid, j, q_sim, 0, physicsClientId=cid)
-        for q, j in zip(Q_INIT, JOINTS):  # TriFingerPlatform's initial_robot_position
-            p.resetJointState(fid, j, q, 0, physicsClientId=cid)
-        self._fid = fid
-        self._cube = self._load_cube(cube_pos, cube_orn)
-        self._built = True
-        self._marker = None
-
-    def _load_cube(self, pos, orn):
-        kwargs = {"globalScaling": self._cube_scale} if self._cube_scale != 1.0 else {}
-        return p.loadURDF(fileName=CUBE_URDF, basePosition=pos, baseOrientation=orn,
-                          physicsClientId=self._cid, **kwargs)
-
-    def _reset_inplace(self, cube_pos, cube_orn, reload_cube):
-        cid, fid = self._cid, self._fid
-        for q, j in zip(Q_INIT, JOINTS):
-            p.resetJointState(fid, j, q, 0, physicsClientId=cid)
-        if reload_cube:  # new cube width under domain randomization
-            p.removeBody(self._cube, physicsClientId=cid)
-            self._cube = self._load_cube(cube_pos, cube_orn)
-        else:
-            p.resetBasePositionAndOrientation(self._cube, cube_pos, cube_orn, physicsClientId=cid)
-            p.resetBaseVelocity(self._cube, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
-        p.setTimeStep(0.001, physicsClientId=cid)
-
-    def _randomize_dynamics(self, rng):
-        """Per-episode dynamics of FACTS 5: U(0.9 p, 1.1 p) for the finger links, cube mass."""
-        cid, fid = self._cid, self._fid
-        masses = rng.uniform(0.9, 1.1, 3) * np.array([0.26, 0.25, 0.021])
-        scale = rng.uniform(0.9, 1.1, 7)
-        rest, jd, lf, sf, rf, ld, ad = scale * np.array([0.8, 0.0, 0.1, 0.1, 0.1, 0.5, 0.5])
-        for i, link in enumerate(JOINTS):
-            p.changeDynamics(fid, link, mass=masses[i % 3], restitution=rest, jointDamping=jd,
-                             lateralFriction=lf, spinningFriction=sf, rollingFriction=rf,
-                             linearDamping=ld, angularDamping=ad, physicsClientId=cid)
-        p.changeDynamics(self._cube, -1, mass=rng.uniform(0.75, 1.25) * CUBE_MASS, physicsClientId=cid)
-
-    # ----------------------------------------------------------------------------------- stepping
-    def _capture(self, t):
-        """Emulated camera frame at substep t: exact pose before the substep's physics step."""
-        pos, orn = p.getBasePositionAndOrientation(self._cube, physicsClientId=self._cid)
-        self._cam_t.append(t)
-        self._cam_pose.append(pos + orn)
-
-    def _advance(self, tau0, n):
-        """n 1 kHz substeps with the desired torque tau0 (already clipped to +-0.396).
-
-        Per substep, as ``SimFinger.append_desired_action``: read joint velocities, damp in place
-        (tau -= k_d dq in the torque dtype), clip, set TORQUE_CONTROL, stepSimulation.
-        """
-        cid, fid = self._cid, self._fid
-        get_states, set_motors, step = p.getJointStates, p.setJointMotorControlArray, p.stepSimulation
-        torque_mode, joints, kd, lim = p.TORQUE_CONTROL, JOINTS, SAFETY_KD, MAX_MOTOR_TORQUE
-        interval = 1 if self.settings.pose_every_step else CAMERA_INTERVAL
-        subtract, minimum, maximum, array = np.subtract, np.minimum, np.maximum, np.array
-        tau = np.empty_like(tau0)
-        t = self._t
-        for _ in range(n):
-            t += 1
-            if t % interval == 0:
-                self._capture(t)
-            js = get_states(fid, joints, physicsClientId=cid)
-            vel = array([s[1] for s in js])
-            # = tau0.copy(); tau -= kd * vel (computed in float64, stored in the torque dtype);
-            # then clip(tau, -lim, lim) as min(max(.)), the same values as SimFinger's clip
-            subtract(tau0, kd * vel, out=tau)
-            maximum(tau, -lim, out=tau)
-            minimum(tau, lim, out=tau)
-            set_motors(fid, joints, torque_mode, forces=tau.tolist(), physicsClientId=cid)
-            step(physicsClientId=cid)
-        self._t = t
-        self._q = array([s[0] for s in js])
-        self._dq = vel
-        self._tau = tau
-
     # ------------------------------------------------------------------------------- gym methods
     def reset(self, *, seed=None, options=None):
         """Start an episode: new goals, cube start, world reset, one zero-torque substep (t = 0).
@@ -398,30 +419,11 @@ class CubeTrajectoryEnv(gym.Env):
         s, rng = self.settings, self.np_random
         options = options or {}
         if s.domain_randomization:
-            self._cube_scale = float(rng.uniform(0.95, 1.025))
-        # goals: a trajectory [(t, goal)] in 1 kHz time indices
-        if options.get("trajectory") is not None:
-            self.trajectory = self._check_trajectory(options["trajectory"])
-        elif s.mode == "rrc":
-            self.trajectory = sample_rrc_trajectory(s.task, rng)
-        else:
-            n_goals = -(-s.episode_steps // s.steps_per_goal)
-            dt = s.steps_per_goal * s.step_size
-            self.trajectory = [(i * dt, sample_goal(s.task, rng)) for i in range(n_goals)]
+            self._cube_scale = float(rng.uniform(*DR_CUBE_SCALE))
+        self.trajectory = self._episode_goals(options.get("trajectory"))  # [(t, goal)], 1 kHz indices
         self._goal_times = [t for t, _ in self.trajectory]
         self._goals = np.stack([g for _, g in self.trajectory])
-        # cube start
-        if options.get("cube_pose") is not None:
-            cube_pos, cube_orn = (tuple(float(v) for v in x) for x in options["cube_pose"])
-        elif s.mode == "rrc" or not s.noisy_reset:
-            cube_pos, cube_orn = RRC_INITIAL_CUBE_POSITION, (0.0, 0.0, 0.0, 1.0)
-            if self._cube_scale != 1.0:
-                cube_pos = (0.0, 0.0, CUBE_WIDTH * self._cube_scale / 2)
-        else:
-            x, y = np.clip(rng.normal(0, 0.1, 2), -0.1, 0.1)
-            yaw = 2 * math.atan(rng.normal())
-            cube_pos = (float(x), float(y), CUBE_WIDTH * self._cube_scale / 2)
-            cube_orn = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+        cube_pos, cube_orn = self._start_pose(options.get("cube_pose"))
         self.initial_cube_pose = (cube_pos, cube_orn)
         if s.reset_mode == "exact" or not self._built:
             self._build(cube_pos, cube_orn)
@@ -432,7 +434,7 @@ class CubeTrajectoryEnv(gym.Env):
         # the reference's reset applies one zero-torque substep: time index 0
         self._t = -1
         self._cam_t, self._cam_pose = [], []
-        self._advance(np.zeros(9, dtype=_TORQUE_DTYPE), 1)
+        self._advance(np.zeros(9, dtype=np.float32), 1)
         self._step_count = 0
         self._held = np.array(self._cam_pose[-1])
         self._cam_t, self._cam_pose = [self._cam_t[-1]], [self._cam_pose[-1]]
@@ -441,126 +443,35 @@ class CubeTrajectoryEnv(gym.Env):
         self._vel = np.zeros(7)
         return self._observation(), {"time_index": self._t}
 
-    def _check_trajectory(self, traj):
-        try:
-            out = [(int(t), np.asarray(g, dtype=np.float64).reshape(self.goal_dim)) for t, g in traj]
-        except (TypeError, ValueError):
-            raise ValueError(f"options['trajectory'] must be a list of (t, goal) with goals of length "
-                             f"{self.goal_dim}; pass e.g. env.sample_rrc_trajectory(task, rng).") from None
-        ts = [t for t, _ in out]
-        if not out or ts[0] != 0 or any(b <= a for a, b in itertools.pairwise(ts)):
-            raise ValueError("options['trajectory'] must start at t = 0 with strictly increasing times; "
-                             "fix the time indices.")
-        return out
-
-    def _noisy_pose(self, pose):
-        """Camera noise of FACTS 5: position + U(+-2 mm), orientation q (x) R_zyx(U(+-0.1 rad))."""
-        rng = self.np_random
-        pos = pose[:3] + rng.uniform(-0.002, 0.002, 3)
-        orn = (Rotation.from_quat(pose[3:]) * Rotation.from_euler("ZYX", rng.uniform(-0.1, 0.1, 3))).as_quat()
-        if np.dot(orn, pose[3:]) < 0:  # keep the sign of the clean quaternion (raw-difference features)
-            orn = -orn
-        return np.concatenate([pos, orn])
-
-    def _active_goal(self, t):
-        return self._goals[bisect.bisect_right(self._goal_times, t) - 1]
-
-    def _observation(self):
-        s = self.settings
-        q, dq, tau = self._q, self._dq, np.asarray(self._tau, dtype=np.float64)
-        pose = self._obs_pose
-        if s.domain_randomization:
-            rng = self.np_random
-            q = np.clip(q + rng.uniform(-0.005, 0.005, 9), Q_LOW, Q_HIGH)
-            dq = np.clip(dq + rng.uniform(-0.005, 0.005, 9), -MAX_VELOCITY, MAX_VELOCITY)
-            tau = np.clip(tau + rng.uniform(-0.01, 0.01, 9), -ACTION_MAX, ACTION_MAX)
-        obs = np.concatenate([q, dq, tau, pose, self._vel])
-        ag = self._held[: self.goal_dim].copy()
-        return {"observation": obs, "achieved_goal": ag, "desired_goal": self._active_goal(self._t).copy()}
-
     def step(self, action):
-        """Apply one torque action for step_size substeps; returns (obs, r, terminated, truncated, info)."""
-        if not self._built or self._t < 0:
-            raise RuntimeError("Call reset() before step().")
-        if self._step_count >= self.max_steps:
-            raise RuntimeError("The episode is over (truncated); call reset() before step().")
-        a = np.asarray(action)
-        if a.shape != (9,):
-            raise ValueError(f"action has shape {a.shape}; pass 9 joint torques, shape (9,).")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action contains NaN or inf; pass 9 finite joint torques.")
-        a = a.astype(np.float32)
-        if np.any(np.abs(a) > np.float32(ACTION_MAX)):
-            raise ValueError(f"action is outside the action space [-{ACTION_MAX}, {ACTION_MAX}] Nm; "
-                             "clip it (np.clip(a, -0.397, 0.397)).")
+        """Apply one torque action for step_size substeps; returns (obs, r, terminated, truncated, info).
+
+        The reward and the info errors compare the achieved goal after the action with the goal the
+        action was chosen for. info: rrc_score (pro also rrc2020_score, pos_dev, ori_dev) summed over
+        the substeps, is_success, pos_error / pos_success, xy_error / xy_success (what r_xy rewards),
+        ori_success (pro also ori_error), time_index. Episodes never terminate; they are truncated
+        after max_steps.
+        """
+        a = self._checked_action(action)
         s = self.settings
         goal = self._active_goal(self._t)  # the goal this action is chosen for
         t0 = self._t
         if s.domain_randomization:
             rng = self.np_random
-            p.setTimeStep(rng.uniform(0.0009, 0.0012), physicsClientId=self._cid)
-            a = np.clip(a + rng.uniform(-0.001, 0.001, 9), -ACTION_MAX, ACTION_MAX).astype(np.float32)
-        tau0 = np.clip(a.astype(_TORQUE_DTYPE), -MAX_MOTOR_TORQUE, MAX_MOTOR_TORQUE)
-        self._advance(tau0, s.step_size)
+            p.setTimeStep(rng.uniform(*DR_TIME_STEP), physicsClientId=self._cid)
+            a = np.clip(a + rng.uniform(-DR_ACTION_NOISE, DR_ACTION_NOISE, 9), -ACTION_MAX, ACTION_MAX)
+            a = a.astype(np.float32)
+        self._advance(np.clip(a, -MAX_MOTOR_TORQUE, MAX_MOTOR_TORQUE), s.step_size)
         self._step_count += 1
         info = self._substep_scores(t0)
-        # held pose and observation features (FACTS 1.6 velocity rule)
-        new_frame = self._cam_t[-1] > t0
-        self._held = np.array(self._cam_pose[-1])
-        self._cam_t, self._cam_pose = [self._cam_t[-1]], [self._cam_pose[-1]]
-        if new_frame:
-            self._obs_pose = self._noisy_pose(self._held) if s.domain_randomization else self._held
-        diff = self._obs_pose - self._prev_obs_pose
-        if np.any(diff != 0):
-            self._vel = diff
-        self._prev_obs_pose = self._obs_pose
+        self._update_held_pose(new_frame=self._cam_t[-1] > t0)
         obs = self._observation()
         ag = obs["achieved_goal"]
         reward = float(self.compute_reward(ag, goal, None))
-        pos_err = float(np.linalg.norm(ag[:3] - goal[:3]))
-        ori_err = float(quat_angle(goal[3:], self._held[3:])) if self.goal_dim == 7 else float(
-            quat_angle(np.array([0.0, 0.0, 0.0, 1.0]), self._held[3:]))
-        xy_err = float(np.linalg.norm(ag[:2] - goal[:2]))
-        pos_ok = pos_err <= s.success_threshold
-        ori_ok = ori_err <= s.ori_threshold
-        info.update(
-            is_success=float(pos_ok and (ori_ok or self.goal_dim == 3)),
-            pos_error=pos_err,
-            xy_error=xy_err,
-            xy_success=float(xy_err <= s.xy_threshold),  # what r_xy (Eq. 3) rewards
-            ori_error=ori_err,
-            pos_success=float(pos_ok),
-            ori_success=float(ori_ok),
-            time_index=self._t,
-        )
+        info.update(self._goal_info(ag, goal), time_index=self._t)
         truncated = self._step_count >= self.max_steps
         return obs, reward, False, truncated, info
 
-    def _substep_scores(self, t0):
-        """Scores of substeps t0+1 .. t0+n, vectorised over segments of constant (held pose, goal).
-
-        rrc_score = -sum_t c(goal(t), pose(t)) with c of Eq. 1 (move_cube_on_trajectory.evaluate_state,
-        goal active at index t, camera pose held at t); pro also rrc2020_score (difficulty-4 cost
-        (c + angle/pi)/2), pos_dev = sum_t ||e_xyz||, ori_dev = sum_t angle.
-        """
-        n = self.settings.step_size
-        # segment starts: the first substep, new camera frames, goal switches (few per step)
-        starts = sorted({t0 + 1, *(c for c in self._cam_t if c > t0 + 1),
-                         *(g for g in self._goal_times if t0 + 1 < g <= t0 + n)})
-        counts = np.diff(np.array(starts + [t0 + n + 1]))
-        seg_pose = np.array([self._cam_pose[bisect.bisect_right(self._cam_t, t) - 1] for t in starts])
-        seg_goal = self._goals[[bisect.bisect_right(self._goal_times, t) - 1 for t in starts]]
-        cost = rrc_position_cost(seg_goal[:, :3], seg_pose[:, :3])
-        info = {"rrc_score": -float(np.sum(cost * counts))}
-        if self.goal_dim == 7:
-            angle = quat_angle(seg_goal[:, 3:], seg_pose[:, 3:])
-            dist = np.linalg.norm(seg_goal[:, :3] - seg_pose[:, :3], axis=-1)
-            info["rrc2020_score"] = -float(np.sum((cost + angle / np.pi) / 2 * counts))
-            info["pos_dev"] = float(np.sum(dist * counts))
-            info["ori_dev"] = float(np.sum(angle * counts))
-        return info
-
-    # ----------------------------------------------------------------------------------- rewards
     def compute_reward(self, achieved_goal, desired_goal, info=None):
         """Learning reward for achieved goal(s) after the action vs goal(s); any leading shape.
 
@@ -568,35 +479,9 @@ class CubeTrajectoryEnv(gym.Env):
         sparse: -[||e_xyz|| > success_threshold] [+ r_ori]; dis: r_dis (Eq. 6) [+ r_ori].
         ``info`` is ignored. Returns a float for a single goal, else an array of the batch shape.
         """
-        s = self.settings
-        ag = np.asarray(achieved_goal, dtype=np.float64)
-        g = np.asarray(desired_goal, dtype=np.float64)
-        d = ag[..., :3] - g[..., :3]
-        if s.reward in ("paper", "xyz_z"):
-            r_xy = -(np.linalg.norm(d[..., :2], axis=-1) > s.xy_threshold).astype(np.float64)
-            dz = g[..., 2] - ag[..., 2]
-            r_z = np.where(dz > 0, -s.z_scale * np.abs(dz), -(s.z_scale / 2) * np.abs(dz))
-            r = r_xy + r_z
-        elif s.reward == "sparse":
-            r = -(np.linalg.norm(d, axis=-1) > s.success_threshold).astype(np.float64)
-        else:
-            r = -np.linalg.norm(d, axis=-1)
-        if self.goal_dim == 7:
-            r = r - (quat_angle(g[..., 3:7], ag[..., 3:7]) > s.ori_threshold)
+        r = goal_reward(achieved_goal, desired_goal, self.settings)
         return float(r) if np.ndim(r) == 0 else r
 
-    def _reward_bounds(self):
-        s = self.settings
-        n_ori = 1.0 if self.goal_dim == 7 else 0.0
-        if s.reward in ("paper", "xyz_z"):
-            low = -1.0 - s.z_scale * (MAX_HEIGHT - MIN_HEIGHT)
-        elif s.reward == "sparse":
-            low = -1.0
-        else:
-            low = -float(np.hypot(2 * ARENA_RADIUS, MAX_HEIGHT))
-        return (low - n_ori, 0.0)
-
-    # ------------------------------------------------------------------------------------ render
     def render(self, width=320, height=240):
         """RGB frame (height, width, 3) uint8 from pybullet's CPU renderer, goal shown as a green
         translucent cube (a visual-only body: it has no collision shape, so physics is unchanged)."""
@@ -638,14 +523,447 @@ class CubeTrajectoryEnv(gym.Env):
         pos, orn = p.getBasePositionAndOrientation(self._cube, physicsClientId=self._cid)
         return np.array(pos), np.array(orn)
 
+    # ------------------------------------------------------------------ episode start and goals
+    def _episode_goals(self, trajectory):
+        """The episode's goal trajectory: the given one, the RRC schedule, or a training goal every
+        steps_per_goal agent steps."""
+        s = self.settings
+        if trajectory is not None:
+            return self._check_trajectory(trajectory)
+        if s.mode == "rrc":
+            return sample_rrc_trajectory(s.task, self.np_random)
+        n_goals = -(-s.episode_steps // s.steps_per_goal)
+        dt = s.steps_per_goal * s.step_size
+        return [(i * dt, sample_goal(s.task, self.np_random)) for i in range(n_goals)]
 
-def make(task="position", **settings):
-    """Create the env: ``make(task="pro", reward="sparse", mode="rrc")``. Settings: EnvSettings."""
-    names = {f.name for f in fields(EnvSettings)}
-    bad = sorted(set(settings) - names)
-    if bad:
-        raise ValueError(f"unknown env setting(s) {', '.join(bad)}; valid ones: {', '.join(sorted(names))}.")
-    return CubeTrajectoryEnv(EnvSettings(task=task, **settings))
+    def _check_trajectory(self, traj):
+        try:
+            out = [(int(t), np.asarray(g, dtype=np.float64).reshape(self.goal_dim)) for t, g in traj]
+        except (TypeError, ValueError):
+            raise ValueError(f"options['trajectory'] must be a list of (t, goal) with goals of length "
+                             f"{self.goal_dim}; pass e.g. env.sample_rrc_trajectory(task, rng).") from None
+        ts = [t for t, _ in out]
+        if not out or ts[0] != 0 or any(b <= a for a, b in itertools.pairwise(ts)):
+            raise ValueError("options['trajectory'] must start at t = 0 with strictly increasing times; "
+                             "fix the time indices.")
+        return out
+
+    def _start_pose(self, cube_pose):
+        """Cube start (position, quaternion): the given one, the official RRC start, or the noisy
+        training start of the authors' code (xy ~ clip(N(0, 0.1), +-0.1), yaw = 2 atan(N(0, 1)))."""
+        s, rng = self.settings, self.np_random
+        if cube_pose is not None:
+            return tuple(tuple(float(v) for v in x) for x in cube_pose)
+        if s.mode == "rrc" or not s.noisy_reset:
+            if self._cube_scale != 1.0:
+                return (0.0, 0.0, CUBE_WIDTH * self._cube_scale / 2), (0.0, 0.0, 0.0, 1.0)
+            return RRC_INITIAL_CUBE_POSITION, (0.0, 0.0, 0.0, 1.0)
+        x, y = np.clip(rng.normal(0, START_XY_SD, 2), -START_XY_MAX, START_XY_MAX)
+        yaw = 2 * math.atan(rng.normal())
+        quat = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+        return (float(x), float(y), CUBE_WIDTH * self._cube_scale / 2), quat
+
+    def _active_goal(self, t):
+        return self._goals[bisect.bisect_right(self._goal_times, t) - 1]
+
+    # --------------------------------------------------------------------- observation and info
+    def _checked_action(self, action):
+        """The action as float32 (9,), or a one-sentence error."""
+        if not self._built or self._t < 0:
+            raise RuntimeError("Call reset() before step().")
+        if self._step_count >= self.max_steps:
+            raise RuntimeError("The episode is over (truncated); call reset() before step().")
+        a = np.asarray(action)
+        if a.shape != (9,):
+            raise ValueError(f"action has shape {a.shape}; pass 9 joint torques, shape (9,).")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action contains NaN or inf; pass 9 finite joint torques.")
+        a = a.astype(np.float32)
+        if np.any(np.abs(a) > np.float32(ACTION_MAX)):
+            raise ValueError(f"action is outside the action space [-{ACTION_MAX}, {ACTION_MAX}] Nm; "
+                             f"clip it (np.clip(a, -{ACTION_MAX}, {ACTION_MAX})).")
+        return a
+
+    def _update_held_pose(self, new_frame):
+        """Hold the last camera frame; on a new frame, refresh the policy's (DR: noisy) pose; the
+        velocity features keep the last non-zero change of that pose (authors' code)."""
+        self._held = np.array(self._cam_pose[-1])
+        self._cam_t, self._cam_pose = [self._cam_t[-1]], [self._cam_pose[-1]]
+        if new_frame and self.settings.domain_randomization:
+            self._obs_pose = self._noisy_pose(self._held)
+        elif new_frame:
+            self._obs_pose = self._held
+        diff = self._obs_pose - self._prev_obs_pose
+        if np.any(diff != 0):
+            self._vel = diff
+        self._prev_obs_pose = self._obs_pose
+
+    def _noisy_pose(self, pose):
+        """Camera noise of the authors' code: position + U(+-2 mm), orientation q (x) R_zyx(U(+-0.1 rad))."""
+        rng = self.np_random
+        pos = pose[:3] + rng.uniform(-DR_CAMERA_POS_NOISE, DR_CAMERA_POS_NOISE, 3)
+        euler = rng.uniform(-DR_CAMERA_ORI_NOISE, DR_CAMERA_ORI_NOISE, 3)
+        orn = (Rotation.from_quat(pose[3:]) * Rotation.from_euler("ZYX", euler)).as_quat()
+        if np.dot(orn, pose[3:]) < 0:  # keep the sign of the clean quaternion (raw-difference features)
+            orn = -orn
+        return np.concatenate([pos, orn])
+
+    def _observation(self):
+        s = self.settings
+        q, dq, tau = self._q, self._dq, np.asarray(self._tau, dtype=np.float64)
+        if s.domain_randomization:
+            rng = self.np_random
+            q = np.clip(q + rng.uniform(-DR_JOINT_NOISE, DR_JOINT_NOISE, 9), Q_LOW, Q_HIGH)
+            dq = np.clip(dq + rng.uniform(-DR_JOINT_NOISE, DR_JOINT_NOISE, 9), -MAX_VELOCITY, MAX_VELOCITY)
+            tau = np.clip(tau + rng.uniform(-DR_TORQUE_NOISE, DR_TORQUE_NOISE, 9), -ACTION_MAX, ACTION_MAX)
+        obs = np.concatenate([q, dq, tau, self._obs_pose, self._vel])
+        ag = self._held[: self.goal_dim].copy()
+        return {"observation": obs, "achieved_goal": ag, "desired_goal": self._active_goal(self._t).copy()}
+
+    def _goal_info(self, ag, goal):
+        """Errors and successes of achieved goal ag vs goal. ori_success of the position task compares
+        the cube's rotation with the identity; ori_error is reported for pro only."""
+        s = self.settings
+        pos_err = float(np.linalg.norm(ag[:3] - goal[:3]))
+        xy_err = float(np.linalg.norm(ag[:2] - goal[:2]))
+        ori_err = float(quat_angle(goal[3:] if self.goal_dim == 7 else IDENTITY_QUAT, self._held[3:]))
+        pos_ok, ori_ok = pos_err <= s.success_threshold, ori_err <= s.ori_threshold
+        info = {"is_success": float(pos_ok and (ori_ok or self.goal_dim == 3)), "pos_error": pos_err,
+                "xy_error": xy_err, "xy_success": float(xy_err <= s.xy_threshold)}  # what r_xy rewards
+        if self.goal_dim == 7:
+            info["ori_error"] = ori_err
+        info.update(pos_success=float(pos_ok), ori_success=float(ori_ok))
+        return info
+
+    def _substep_scores(self, t0):
+        """rrc_scores of substeps t0+1 .. t0+n, over segments of constant (held pose, goal): the goal
+        active at index t and the camera pose held at t, as ``move_cube_on_trajectory.evaluate_state``."""
+        n = self.settings.step_size
+        # segment starts: the first substep, new camera frames, goal switches (few per step)
+        starts = sorted({t0 + 1, *(c for c in self._cam_t if c > t0 + 1),
+                         *(g for g in self._goal_times if t0 + 1 < g <= t0 + n)})
+        counts = np.diff(np.array(starts + [t0 + n + 1]))
+        seg_pose = np.array([self._cam_pose[bisect.bisect_right(self._cam_t, t) - 1] for t in starts])
+        seg_goal = self._goals[[bisect.bisect_right(self._goal_times, t) - 1 for t in starts]]
+        return rrc_scores(seg_goal, seg_pose, counts)
+
+    # ---------------------------------------------------------------------------- world building
+    def _build(self, cube_pos, cube_orn):
+        """(Re)build the world with the official calls in the official order (TriFingerPlatform,
+        SimFinger): plane, fingers, table, containment, joint motors off, joint start, cube."""
+        cid = self._cid
+        if self._built:
+            p.resetSimulation(physicsClientId=cid)
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
+        p.setGravity(*GRAVITY, physicsClientId=cid)
+        p.setTimeStep(SIM_DT, physicsClientId=cid)
+        p.loadURDF("plane_transparent.urdf", [0, 0, -0.01], physicsClientId=cid)
+        fid = p.loadURDF(
+            fileName=self._urdf,
+            basePosition=(0, 0, 0),
+            baseOrientation=(0, 0, 0, 1),
+            useFixedBase=1,
+            flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_SELF_COLLISION,
+            physicsClientId=cid,
+        )
+        for link in JOINTS:
+            # one call per link with exactly these arguments: pybullet applies the per-link values
+            # of a call that sets maxJointVelocity to the base (quirk kept, as SimFinger)
+            p.changeDynamics(bodyUniqueId=fid, linkIndex=link, maxJointVelocity=10, **FINGER_DYNAMICS,
+                             contactStiffness=0.1, contactDamping=0.05, physicsClientId=cid)
+        self._build_table()
+        if self.settings.physics == "fast":
+            self._build_ring()
+        else:
+            col = p.createCollisionShape(shapeType=p.GEOM_MESH, fileName=CONTAINMENT_STL,
+                                         flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid)
+            box = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1,
+                                    basePosition=[0, 0, 0], baseOrientation=[0, 0, 0, 1],
+                                    physicsClientId=cid)
+            p.changeVisualShape(box, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
+        p.setJointMotorControlArray(bodyUniqueId=fid, jointIndices=JOINTS,
+                                    controlMode=p.VELOCITY_CONTROL, targetVelocities=[0] * 9,
+                                    forces=[0] * 9, physicsClientId=cid)
+        for q_sim, j in zip(Q_SIMFINGER, JOINTS):  # SimFinger's own initial position
+            p.resetJointState(fid, j, q_sim, 0, physicsClientId=cid)
+        for q, j in zip(Q_INIT, JOINTS):  # TriFingerPlatform's initial_robot_position
+            p.resetJointState(fid, j, q, 0, physicsClientId=cid)
+        self._fid = fid
+        self._cube = self._load_cube(cube_pos, cube_orn)
+        self._built = True
+        self._marker = None
+
+    def _build_table(self):
+        cid = self._cid
+        half = TABLE_HALF_EXTENTS
+        col = p.createCollisionShape(shapeType=p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+        vis = p.createVisualShape(shapeType=p.GEOM_BOX, halfExtents=half, rgbaColor=TABLE_RGBA,
+                                  physicsClientId=cid)
+        table = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                                  basePosition=(0, 0, -half[2]), baseOrientation=(0, 0, 0, 1),
+                                  baseMass=0, physicsClientId=cid)
+        p.changeDynamics(bodyUniqueId=table, linkIndex=-1, lateralFriction=1, spinningFriction=0.001,
+                         restitution=0, physicsClientId=cid)
+
+    def _build_ring(self):
+        """"fast" containment: FAST_RING_BODIES static bodies, each a compound of the convex ring
+        pieces of neighbouring sectors (default contact parameters, as the official containment
+        body; an arc's bounding box overlaps few links, which keeps the pair count low), and the
+        official mesh as a visual-only body."""
+        cid = self._cid
+        pieces = ring_pieces()
+        for group in np.array_split(np.arange(len(pieces)), FAST_RING_BODIES):
+            obj = _cached_file("containment_ring.obj", _obj_text([pieces[i] for i in group]))
+            col = p.createCollisionShape(shapeType=p.GEOM_MESH, fileName=str(obj), physicsClientId=cid)
+            p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1, useMaximalCoordinates=1,
+                              physicsClientId=cid)
+        vis = p.createVisualShape(shapeType=p.GEOM_MESH, fileName=CONTAINMENT_STL, rgbaColor=CONTAINMENT_RGBA,
+                                  physicsClientId=cid)
+        p.createMultiBody(baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis, useMaximalCoordinates=1,
+                          physicsClientId=cid)
+
+    def _load_cube(self, pos, orn):
+        kwargs = {"globalScaling": self._cube_scale} if self._cube_scale != 1.0 else {}
+        return p.loadURDF(fileName=CUBE_URDF, basePosition=pos, baseOrientation=orn,
+                          physicsClientId=self._cid, **kwargs)
+
+    def _reset_inplace(self, cube_pos, cube_orn, reload_cube):
+        cid, fid = self._cid, self._fid
+        for q, j in zip(Q_INIT, JOINTS):
+            p.resetJointState(fid, j, q, 0, physicsClientId=cid)
+        if reload_cube:  # new cube width under domain randomization
+            p.removeBody(self._cube, physicsClientId=cid)
+            self._cube = self._load_cube(cube_pos, cube_orn)
+        else:
+            p.resetBasePositionAndOrientation(self._cube, cube_pos, cube_orn, physicsClientId=cid)
+            p.resetBaseVelocity(self._cube, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        p.setTimeStep(SIM_DT, physicsClientId=cid)
+
+    def _randomize_dynamics(self, rng):
+        """Per-episode dynamics of the authors' code: U(0.9 p, 1.1 p) for the finger links, cube mass."""
+        cid, fid = self._cid, self._fid
+        masses = rng.uniform(*DR_PARAM_SCALE, 3) * DR_LINK_MASSES
+        scale = rng.uniform(*DR_PARAM_SCALE, len(FINGER_DYNAMICS))
+        dynamics = dict(zip(FINGER_DYNAMICS, scale * np.array(list(FINGER_DYNAMICS.values()))))
+        for i, link in enumerate(JOINTS):
+            p.changeDynamics(fid, link, mass=masses[i % 3], **dynamics, physicsClientId=cid)
+        cube_mass = rng.uniform(*DR_CUBE_MASS_SCALE) * CUBE_MASS
+        p.changeDynamics(self._cube, -1, mass=cube_mass, physicsClientId=cid)
+
+    # ----------------------------------------------------------------------------------- stepping
+    def _capture(self, t):
+        """Emulated camera frame at substep t: exact pose before the substep's physics step."""
+        pos, orn = p.getBasePositionAndOrientation(self._cube, physicsClientId=self._cid)
+        self._cam_t.append(t)
+        self._cam_pose.append(pos + orn)
+
+    def _advance(self, tau0, n):
+        """n 1 kHz substeps with the desired float32 torque tau0 (already clipped to +-0.396).
+
+        Per substep, as ``SimFinger.append_desired_action``: read joint velocities, damp in place
+        (tau -= k_d dq, stored in tau0's dtype: float32), clip, set TORQUE_CONTROL, stepSimulation.
+        """
+        cid, fid = self._cid, self._fid
+        get_states, set_motors, step = p.getJointStates, p.setJointMotorControlArray, p.stepSimulation
+        torque_mode, joints, kd, lim = p.TORQUE_CONTROL, JOINTS, SAFETY_KD, MAX_MOTOR_TORQUE
+        interval = 1 if self.settings.pose_every_step else CAMERA_INTERVAL
+        subtract, minimum, maximum, array = np.subtract, np.minimum, np.maximum, np.array
+        tau = np.empty_like(tau0)
+        t = self._t
+        for _ in range(n):
+            t += 1
+            if t % interval == 0:
+                self._capture(t)
+            js = get_states(fid, joints, physicsClientId=cid)
+            vel = array([s[1] for s in js])
+            # = tau0.copy(); tau -= kd * vel (computed in float64, stored in float32);
+            # then clip(tau, -lim, lim) as min(max(.)), the same values as SimFinger's clip
+            subtract(tau0, kd * vel, out=tau)
+            maximum(tau, -lim, out=tau)
+            minimum(tau, lim, out=tau)
+            set_motors(fid, joints, torque_mode, forces=tau.tolist(), physicsClientId=cid)
+            step(physicsClientId=cid)
+        self._t = t
+        self._q = array([s[0] for s in js])
+        self._dq = vel
+        self._tau = tau
+
+
+# --------------------------------------------------------------------------------------------------
+# Robot model files: the "fast" collision geometry (reduced finger hulls, containment ring) and the
+# "rrc2021" fingertips; robot_urdf() is what the env loads
+# --------------------------------------------------------------------------------------------------
+
+# "fast" physics: per finger link, the collision mesh of the URDF, the vertex budget of its reduced
+# convex hull and the largest allowed shrink (m) of that hull vs the official one (the Hausdorff
+# distance; the reduced hull lies inside the official one). Tips and lower links touch the cube.
+FAST_HULLS = {
+    "upper": ("prox-sim.stl", 24, 0.003),
+    "middle": ("int_sim.stl", 32, 0.003),
+    "lower": ("tip_link_sim.stl", 32, 0.002),
+    "tip": ("tip_sim.stl", 24, 0.002),
+}
+# "fast" physics: the concave containment trimesh becomes a ring of convex pieces. Its profile
+# (radius, height) is split into the wall with its foot and the slope above it; each of the
+# FAST_RING_SECTORS sectors holds the convex hull of each part between the sector's two angles.
+FAST_RING_SECTORS = 72
+FAST_RING_BODIES = 12  # static bodies the pieces are grouped into (neighbouring sectors together)
+RING_WALL_MAX_R, RING_FOOT_MAX_Z = 0.2010, 0.0065  # wall: r < 0.201 m (up to its top) or the foot
+RING_SLOPE_MIN_R, RING_SLOPE_MIN_Z = 0.2005, 0.028  # slope: from the wall top outwards and up
+# robot "rrc2021": robot_properties_fingers before April 2024 (the trifingerpro.urdf of RRC 2021)
+# gave each fingertip link a first inertial block xacro add_inertia(0.01 m box, com 0, 0.031 kg);
+# pybullet reads the first block. Today's model (2.0.2) has one block of 0.0092 kg.
+RRC2021_TIP_MASS = 0.031
+RRC2021_TIP_INERTIA = RRC2021_TIP_MASS / 12.0 * (0.01**2 + 0.01**2)
+CACHE_DIR = pathlib.Path(tempfile.gettempdir()) / "trifinger_env_cache"
+
+
+def _tip_inertial_2021():
+    i = RRC2021_TIP_INERTIA
+    return (f'<inertial>\n      <origin rpy="0 0 0" xyz="0 0 0"/>\n      <mass value="{RRC2021_TIP_MASS}"/>\n'
+            f'      <inertia ixx="{i!r}" iyy="{i!r}" izz="{i!r}" ixy="0" ixz="0" iyz="0"/>\n'
+            '    </inertial>\n    ')
+
+
+def robot_urdf(physics="official", robot="current"):
+    """Path of the finger URDF to load: the official trifingerpro.urdf for ("official", "current"),
+    else a rewritten copy in CACHE_DIR (mesh paths made absolute; "fast": each finger link's
+    <collision> mesh is the OBJ of its reduced hull; "rrc2021": the 2021 fingertip inertial block
+    is put first). Inertial blocks are otherwise copied unchanged."""
+    _check_choice("physics", physics, PHYSICS_CHOICES)
+    _check_choice("robot", robot, ROBOT_CHOICES)
+    if physics == "official" and robot == "current":
+        return FINGER_URDF
+    text = pathlib.Path(FINGER_URDF).read_text()
+    text = text.replace("package://robot_properties_fingers/", f"{_RPF_DIR}/")
+    if robot == "rrc2021":
+        text = re.sub(r'(<link name="finger_tip_link_\d+">.*?)(<inertial>)',
+                      lambda m: m.group(1) + _tip_inertial_2021() + m.group(2), text, flags=re.DOTALL)
+    if physics == "fast":
+        for h in fast_hulls().values():
+            path = _cached_file(f"{h['mesh'][:-4]}_hull.obj", _obj_text([h["vertices"]]))
+            mesh = re.escape(h["mesh"])
+            text = re.sub(rf'(<collision>\s*<origin[^>]*>\s*<geometry>\s*<mesh filename=")[^"]*{mesh}"',
+                          lambda m, pth=path: m.group(1) + f'{pth}"', text)
+    return str(_cached_file(f"trifingerpro_{physics}_{robot}.urdf", text))
+
+
+def _read_stl(path):
+    """Triangle vertices (3 n, 3) of a binary or ASCII STL file."""
+    data = pathlib.Path(path).read_bytes()
+    n = int(np.frombuffer(data[80:84], dtype="<u4")[0]) if len(data) >= 84 else -1
+    if 84 + 50 * n == len(data):
+        rows = np.frombuffer(data[84:], dtype=np.dtype([("n", "<3f4"), ("v", "<9f4"), ("a", "<u2")]))
+        return rows["v"].reshape(-1, 3).astype(np.float64)
+    return np.array(re.findall(rb"vertex\s+(\S+)\s+(\S+)\s+(\S+)", data), dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=1)
+def official_link_hulls():
+    """{link: (n, 3) vertices (link frame) of the convex hull of the link's official collision mesh}.
+
+    pybullet collides a URDF mesh as the convex hull of its vertices (``getMeshData`` reports 212,
+    577, 299 and 570 hull vertices; qhull finds 212, 582, 303 and 570 on the same STL files).
+    """
+    meshes = _RPF_DIR / "meshes" / "pro"
+    out = {}
+    for name, (mesh, _, _) in FAST_HULLS.items():
+        v = _read_stl(meshes / mesh)
+        out[name] = v[ConvexHull(v).vertices]
+    return out
+
+
+def reduce_hull(points, n_vertices):
+    """Greedy farthest-point hull: the n vertices of `points` that bound its convex hull best.
+
+    Starts from the 6 axis-extreme points and repeatedly adds the point farthest outside the current
+    hull (largest signed distance to its facet planes), so the hull grows where it is shrunk most.
+    Returns the chosen points (n, 3); their hull lies inside the hull of `points`.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    chosen = list(dict.fromkeys(int(i) for i in np.r_[pts.argmin(0), pts.argmax(0)]))
+    while len(chosen) < min(n_vertices, len(pts)):
+        eq = ConvexHull(pts[chosen]).equations
+        outside = (pts @ eq[:, :3].T + eq[:, 3]).max(1)
+        outside[chosen] = -np.inf
+        chosen.append(int(outside.argmax()))
+    return pts[chosen]
+
+
+def hull_shrink(official, reduced):
+    """Largest distance (m) from a vertex of the official hull to the reduced hull: the Hausdorff
+    distance when the reduced hull lies inside (the distance to a convex set is largest at a vertex).
+    Each distance is a non-negative least-squares fit of convex weights (sum-to-one row weighted)."""
+    weight = 1e3
+    a = np.vstack([np.asarray(reduced, dtype=np.float64).T, np.full(len(reduced), weight)])
+    return max(nnls(a, np.r_[v, weight])[1] for v in np.asarray(official, dtype=np.float64))
+
+
+@functools.lru_cache(maxsize=1)
+def fast_hulls():
+    """{link: {"mesh", "vertices" (k, 3), "official_vertices", "max_shrink_m"}} of the fast physics."""
+    out = {}
+    for name, (mesh, budget, _) in FAST_HULLS.items():
+        official = official_link_hulls()[name]
+        reduced = reduce_hull(official, budget)
+        out[name] = {"mesh": mesh, "vertices": reduced, "official_vertices": len(official),
+                     "max_shrink_m": float(hull_shrink(official, reduced))}
+    return out
+
+
+def hull_report():
+    """Per finger link: vertex budget, official and fast hull vertex counts, largest shrink (mm)."""
+    return {name: {"official_vertices": h["official_vertices"], "fast_vertices": len(h["vertices"]),
+                   "budget": FAST_HULLS[name][1], "max_shrink_mm": round(1e3 * h["max_shrink_m"], 3),
+                   "tolerance_mm": 1e3 * FAST_HULLS[name][2]}
+            for name, h in fast_hulls().items()}
+
+
+def _obj_text(pieces):
+    """Wavefront OBJ with one object per convex piece (its hull triangles). pybullet collides an
+    OBJ mesh as the convex hulls of its objects (one hull; several: a compound of hulls)."""
+    lines, base = [], 1
+    for k, vertices in enumerate(pieces):
+        lines += [f"o piece{k}"] + ["v {!r} {!r} {!r}".format(*map(float, v)) for v in vertices]
+        lines += ["f {} {} {}".format(*(i + base for i in tri)) for tri in ConvexHull(vertices).simplices]
+        base += len(vertices)
+    return "\n".join(lines) + "\n"
+
+
+def _cached_file(name, text):
+    """Path of a file with this text in CACHE_DIR (content-addressed, written once, atomically)."""
+    folder = CACHE_DIR / hashlib.sha1(text.encode()).hexdigest()[:16]
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    if not path.exists():
+        tmp = path.with_name(f"{name}.{os.getpid()}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    return path
+
+
+@functools.lru_cache(maxsize=1)
+def ring_pieces():
+    """Convex pieces (list of (k, 3) vertex arrays) that replace the containment trimesh in "fast".
+
+    The official object_containment_sim.stl is a surface of revolution; its profile points (r, z)
+    are split into the wall (with its foot) and the slope, and each part is swept over
+    FAST_RING_SECTORS equal sectors (vertices at the sector's two boundary angles). The inner face
+    stays at r = 0.195 m at those angles; chords cut at most 0.195 (1 - cos(2.5 deg)) = 0.19 mm in.
+    """
+    v = _read_stl(CONTAINMENT_STL)
+    profile = np.unique(np.round(np.c_[np.hypot(v[:, 0], v[:, 1]), v[:, 2]], 5), axis=0)
+    r, z = profile.T
+    parts = [profile[(r < RING_WALL_MAX_R) | (z < RING_FOOT_MAX_Z)],
+             profile[(r > RING_SLOPE_MIN_R) & (z > RING_SLOPE_MIN_Z)]]
+    angles = np.linspace(0.0, 2 * np.pi, FAST_RING_SECTORS + 1)
+    pieces = []
+    for a0, a1 in itertools.pairwise(angles):
+        for part in parts:
+            ang = np.r_[np.full(len(part), a0), np.full(len(part), a1)]
+            rr, zz = np.tile(part[:, 0], 2), np.tile(part[:, 1], 2)
+            pieces.append(np.c_[rr * np.cos(ang), rr * np.sin(ang), zz])
+    return pieces
 
 
 # --------------------------------------------------------------------------------------------------
@@ -673,9 +991,10 @@ def _record(env_):
     return np.concatenate([q, dq, tau, env_._held[:7]])
 
 
-def _run_ours(actions, reset_mode, states=None):
+def _run_ours(actions, reset_mode, states=None, physics="official"):
     """Our env from the official start (no noisy reset), resets included; per-step states."""
-    e = make("position", noisy_reset=False, reset_mode=reset_mode, episode_steps=actions.shape[1])
+    e = make("position", noisy_reset=False, reset_mode=reset_mode, episode_steps=actions.shape[1],
+             physics=physics)
     e.reset(seed=0)  # build the world once before timing
 
     def run():
@@ -713,7 +1032,7 @@ def _run_floor(actions):
     return spent[0], spent[1], other
 
 
-def _run_reference(actions, states=None, steps_per_action=50):
+def _run_reference(actions, states=None, steps_per_action=STEP_SIZE):
     """The reference loop: a new official TriFingerPlatform per episode (camera_delay_steps=0),
     one zero-torque step, then per 1 kHz step append_desired_action + the observation built."""
     import warnings
@@ -732,8 +1051,8 @@ def _run_reference(actions, states=None, steps_per_action=50):
         platform = None
         for ep in range(actions.shape[0]):
             del platform
-            platform = TriFingerPlatform(initial_object_pose=move_cube.Pose(position=RRC_INITIAL_CUBE_POSITION),
-                                         camera_delay_steps=0)
+            start = move_cube.Pose(position=RRC_INITIAL_CUBE_POSITION)
+            platform = TriFingerPlatform(initial_object_pose=start, camera_delay_steps=0)
             t = platform.append_desired_action(platform.Action(torque=np.zeros(9, dtype=np.float32)))
             obs = observe(platform, t)
             if states is not None:
@@ -754,16 +1073,19 @@ def benchmark(episodes=6, steps=50, repeats=1, seed=0):
     stepSimulation), all on the same random-torque trajectories from the official start, run
     interleaved; medians over repeats. ``*_cpu`` values use this process's CPU time instead of wall
     time (less sensitive to other jobs on the machine). bit_identical: ours with exact resets equals
-    the reference loop at every agent step (joint q, dq, applied torque, cube pose)."""
-    actions = np.random.default_rng(seed).uniform(-ACTION_MAX, ACTION_MAX, (episodes, steps, 9)).astype(np.float32)
+    the reference loop at every agent step (joint q, dq, applied torque, cube pose). ``fast_*``: our
+    env (in-place reset) on the "fast" physics, side by side; fast_speedup = fast / ours."""
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-ACTION_MAX, ACTION_MAX, (episodes, steps, 9)).astype(np.float32)
     n = episodes * steps
-    wall = {"ours": [], "ours_exact": [], "reference": [], "floor": []}
+    wall = {"ours": [], "fast": [], "ours_exact": [], "reference": [], "floor": []}
     cpu = {k: [] for k in wall}
     others, identical = [], True
     for rep in range(repeats):
         ours_states, ref_states = [], []
         runs = {
             "ours": lambda: _run_ours(actions, "inplace"),
+            "fast": lambda: _run_ours(actions, "inplace", physics="fast"),
             "ours_exact": lambda st=ours_states: _run_ours(actions, "exact", st),
             "reference": lambda st=ref_states: _run_reference(actions, st),
             "floor": lambda: _run_floor(actions),
@@ -784,6 +1106,11 @@ def benchmark(episodes=6, steps=50, repeats=1, seed=0):
         "speedup": round(w["ours"] / w["reference"], 3),
         "ours_over_floor": round(w["ours"] / w["floor"], 3),
         "bit_identical": bool(identical),
+        "fast_steps_per_s": round(w["fast"], 1),
+        "fast_speedup": round(w["fast"] / w["ours"], 3),
+        "fast_steps_per_cpu_s": round(c["fast"], 1),
+        "fast_speedup_cpu": round(c["fast"] / c["ours"], 3),
+        "fast_hulls": hull_report(),
         "ours_exact_reset_steps_per_s": round(w["ours_exact"], 1),
         "speedup_exact_reset": round(w["ours_exact"] / w["reference"], 3),
         "ours_steps_per_cpu_s": round(c["ours"], 1),
@@ -799,20 +1126,139 @@ def benchmark(episodes=6, steps=50, repeats=1, seed=0):
     }
 
 
+# --------------------------------------------------------------------------------------------------
+# Same behaviour, fast vs official physics (python env.py --compare-physics)
+# --------------------------------------------------------------------------------------------------
+
+COMPARE_POLICIES = ("random", "push")
+PUSH_GAIN = 10.0  # N per m: the scripted push pulls every fingertip toward the cube centre
+PUSH_NOISE = 0.05  # Nm, sd of the Gaussian noise added to the push torques
+COMPARE_METRICS = ("cube_displacement", "contact_share", "tip_cube_distance", "tip_z", "tip_r")
+SEED_B_OFFSET = 100_000  # official physics on seeds B = seed + SEED_B_OFFSET + i: its own spread
+
+
+def _push_action(e, rng):
+    """Jacobian-transpose push: tau = sum_i J_i(q)^T k (c - tip_i) + noise, clipped to the action space
+    (J_i: linear Jacobian of fingertip i, pybullet calculateJacobian; c: the true cube centre)."""
+    cid, fid = e._cid, e._fid
+    q, zeros = e._q.tolist(), [0.0] * 9
+    centre = e.cube_state()[0]
+    tau = rng.normal(0.0, PUSH_NOISE, 9)
+    for link, tip in zip(TIP_LINKS, _tip_positions(e)):
+        jac = np.array(p.calculateJacobian(fid, link, [0, 0, 0], q, zeros, zeros, physicsClientId=cid)[0])
+        tau += jac.T @ (PUSH_GAIN * (centre - tip))
+    return np.clip(tau, -ACTION_MAX, ACTION_MAX).astype(np.float32)
+
+
+def _tip_positions(e):
+    return np.array([p.getLinkState(e._fid, link, physicsClientId=e._cid)[4] for link in TIP_LINKS])
+
+
+def _compare_episode(e, seed, policy, steps, actions=None):
+    """One episode from the noisy training start of `seed`; returns (actions, metrics). Metrics:
+    cube displacement (m, start to end), share of agent steps ending with a finger-cube contact,
+    and the fingertips' mean distance to the cube centre, height and radius (m)."""
+    e.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    start = e.cube_state()[0]
+    used, contact, tips, dist = [], [], [], []
+    for k in range(steps):
+        if actions is not None:
+            a = actions[k]
+        elif policy == "random":
+            a = rng.uniform(-ACTION_MAX, ACTION_MAX, 9).astype(np.float32)
+        else:
+            a = _push_action(e, rng)
+        e.step(a)
+        used.append(a)
+        tip = _tip_positions(e)
+        tips.append(tip)
+        dist.append(np.linalg.norm(tip - e.cube_state()[0], axis=1))
+        contact.append(bool(p.getContactPoints(bodyA=e._fid, bodyB=e._cube, physicsClientId=e._cid)))
+    tips = np.array(tips)
+    return np.array(used), {
+        "cube_displacement": float(np.linalg.norm(e.cube_state()[0] - start)),
+        "contact_share": float(np.mean(contact)),
+        "tip_cube_distance": float(np.mean(dist)),
+        "tip_z": float(np.mean(tips[..., 2])),
+        "tip_r": float(np.mean(np.hypot(tips[..., 0], tips[..., 1]))),
+    }
+
+
+def _summary(values):
+    v = np.asarray(values, dtype=np.float64)
+    q10, q50, q90 = np.quantile(v, [0.1, 0.5, 0.9])
+    return {"mean": round(float(v.mean()), 5), "sd": round(float(v.std(ddof=1)), 5),
+            "q10": round(float(q10), 5), "q50": round(float(q50), 5), "q90": round(float(q90), 5)}
+
+
+def _compare_metric(official, fast, official_b):
+    """One metric's summaries on official (seeds A), fast and official (seeds B) and the two
+    comparisons with official(A): difference of the means and Kolmogorov-Smirnov p-value."""
+    res = {"official": _summary(official), "fast": _summary(fast), "official_seed_b": _summary(official_b)}
+    res["mean_diff_fast_vs_official"] = round(float(fast.mean() - official.mean()), 5)
+    res["mean_diff_seed_b_vs_official"] = round(float(official_b.mean() - official.mean()), 5)
+    res["ks_p_fast_vs_official"] = round(float(stats.ks_2samp(fast, official).pvalue), 4)
+    res["ks_p_seed_b_vs_official"] = round(float(stats.ks_2samp(official_b, official).pvalue), 4)
+    return res
+
+
+def compare_physics(episodes=100, steps=30, seed=0, policies=COMPARE_POLICIES):
+    """Distributions of per-episode behaviour on "fast" vs "official" physics, identical actions.
+
+    Per policy: the official physics on seeds A = seed + i (the push is closed loop; its actions are
+    recorded there), the same action sequences and starts replayed on "fast", and the official
+    physics on seeds B = seed + SEED_B_OFFSET + i: the official-vs-official spread between two seeds.
+    For each metric: mean, sd, 10/50/90 % quantiles, the mean difference fast - official(A) beside
+    official(B) - official(A), and two-sample Kolmogorov-Smirnov p-values of both comparisons.
+    """
+    out = {"episodes": episodes, "steps": steps, "seed": seed}
+    envs = {ph: make("position", episode_steps=steps, physics=ph) for ph in PHYSICS_CHOICES}
+    for policy in policies:
+        runs = {"official": [], "fast": [], "official_seed_b": []}
+        for i in range(episodes):
+            acts, m = _compare_episode(envs["official"], seed + i, policy, steps)
+            runs["official"].append(m)
+            runs["fast"].append(_compare_episode(envs["fast"], seed + i, policy, steps, acts)[1])
+            seed_b = seed + SEED_B_OFFSET + i
+            runs["official_seed_b"].append(_compare_episode(envs["official"], seed_b, policy, steps)[1])
+        out[policy] = {metric: _compare_metric(*(np.array([m[metric] for m in v]) for v in runs.values()))
+                       for metric in COMPARE_METRICS}
+    for e in envs.values():
+        e.close()
+    return out
+
+
 def main(argv=None):
-    """CLI: ``python env.py --benchmark`` prints one JSON line; without flags, a short smoke run."""
+    """CLI: ``python env.py --benchmark`` and ``python env.py --compare-physics`` print one JSON line
+    each; without flags, one random-action episode of --task (a smoke run)."""
     ap = argparse.ArgumentParser(description="TriFingerPro cube env (official simulator physics).")
-    ap.add_argument("--benchmark", action="store_true", help="ours vs reference loop vs physics floor, one JSON line")
-    ap.add_argument("--episodes", type=int, default=6, help="benchmark episodes")
-    ap.add_argument("--steps", type=int, default=50, help="agent steps per benchmark episode")
+    ap.add_argument("--benchmark", action="store_true",
+                    help="ours vs reference loop vs physics floor, one JSON line")
+    ap.add_argument("--compare-physics", action="store_true",
+                    help="fast vs official physics: behaviour on identical actions, one JSON line")
+    ap.add_argument("--policy", choices=COMPARE_POLICIES, default=None,
+                    help="only this --compare-physics policy")
+    ap.add_argument("--episodes", type=int, default=None,
+                    help="episodes (benchmark 6, --compare-physics 100)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="agent steps per episode (benchmark 50, compare 30)")
     ap.add_argument("--repeats", type=int, default=1, help="benchmark repeats (medians are printed)")
     ap.add_argument("--seed", type=int, default=0, help="random seed")
     ap.add_argument("--task", default="position", choices=["position", "pro"], help="task of the smoke run")
     args = ap.parse_args(argv)
+    if args.episodes is None:
+        args.episodes = 100 if args.compare_physics else 6
+    if args.steps is None:
+        args.steps = 30 if args.compare_physics else 50
     if args.episodes < 1 or args.steps < 1 or args.repeats < 1:
         ap.error("--episodes, --steps and --repeats must be >= 1")
     if args.benchmark:
         print(json.dumps(benchmark(args.episodes, args.steps, args.repeats, args.seed)))
+        return 0
+    if args.compare_physics:
+        policies = (args.policy,) if args.policy else COMPARE_POLICIES
+        print(json.dumps(compare_physics(args.episodes, args.steps, args.seed, policies)))
         return 0
     e = make(args.task)
     e.reset(seed=args.seed)
@@ -821,7 +1267,8 @@ def main(argv=None):
         _, r, _, _, info = e.step(e.action_space.sample())
         total += r
     print(json.dumps({"task": args.task, "steps": e.max_steps, "return": round(total, 3),
-                      "final_pos_error": round(info["pos_error"], 4), "rrc_score": round(info["rrc_score"], 3),
+                      "final_pos_error": round(info["pos_error"], 4),
+                      "rrc_score": round(info["rrc_score"], 3),
                       "steps_per_s": round(e.max_steps / (time.perf_counter() - t0), 1)}))
     return 0
 

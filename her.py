@@ -1,7 +1,7 @@
 """Hindsight Experience Replay: an episode replay buffer and the 'future' relabelling strategy.
 
 Paper, section "Learning algorithm" (subsections "Hindsight Experience Replay", "Rewards and HER"
-and "Goal trajectories"); FACTS.md section 3 and 4.8.
+and "Goal trajectories"), as the authors' reference code her_modules/her.py and replay_buffer.py.
 
 A transition (s_t, g_t, a_t, r_t, s_{t+1}, g_{t+1}) is drawn uniformly from the stored episodes.
 With probability future_p = 1 - 1/(1 + replay_k) (= 0.8 for replay_k = 4) its goal is replaced by
@@ -27,21 +27,27 @@ relabel every goal component within the whole episode (window = T).
 Sampling reads only the sampled rows (fancy indexing with index arrays), so its cost does not
 depend on how full the buffer is.
 
+A worker's buffer can be kept on disk across runs (save_buffer / load_buffer): one chunk file per
+epoch with the episodes stored in it, replayed in order on resume.
+
 Run `python her.py --benchmark` to print the sampling speed for a few buffer fills.
 """
 
 import argparse
 import json
+import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 KEYS = ("obs", "ag", "g", "actions")
+CHUNK, SNAPSHOT = "chunk-", "snapshot-"  # file name prefixes of a stored buffer (see save_buffer)
 
 
 def future_p_from_replay_k(replay_k):
-    """future_p = 1 - 1 / (1 + replay_k): replay_k = 4 -> 0.8 (HER paper, FACTS 3)."""
+    """future_p = 1 - 1 / (1 + replay_k): replay_k = 4 -> 0.8 (HER paper, Andrychowicz et al. 2017)."""
     return 1.0 - 1.0 / (1.0 + replay_k)
 
 
@@ -81,7 +87,8 @@ def sample_her_transitions(episodes, batch_size, future_p, relabel_mask, goal_wi
     T = actions.shape[1]
     window = T if goal_window is None else int(goal_window)
     if window <= 0:
-        raise ValueError(f"goal_window must be a positive number of steps, got {goal_window}; fix the env's goal_window.")
+        raise ValueError(f"goal_window must be a positive number of steps, got {goal_window}; "
+                         "fix the env's goal_window.")
     ep = rng.integers(0, n, size=batch_size)
     t = rng.integers(0, T, size=batch_size)
     out = {
@@ -92,7 +99,7 @@ def sample_her_transitions(episodes, batch_size, future_p, relabel_mask, goal_wi
         "obs_next": obs[ep, t + 1],
         "ag_next": ag[ep, t + 1],
     }
-    # 'future' strategy restricted to the window of the active goal (FACTS 3).
+    # 'future' strategy restricted to the window of the active goal (paper, "Goal trajectories").
     her = rng.random(batch_size) < future_p
     t_end = np.minimum(window * ((t + window) // window), T)  # = window * ceil((t+1)/window)
     future_t = t + 1 + np.floor(rng.random(batch_size) * (t_end - t)).astype(np.int64)
@@ -115,7 +122,7 @@ def sample_her_transitions(episodes, batch_size, future_p, relabel_mask, goal_wi
 
 
 class ReplayBuffer:
-    """Episode replay buffer of one worker (FACTS 4.8): capacity size // T episodes.
+    """Episode replay buffer of one worker (reference replay_buffer.py): capacity size // T episodes.
 
     store() writes whole episodes; when the buffer is full each new episode overwrites a slot drawn
     uniformly at random (the reference's behaviour, not FIFO). Buffers are never shared between
@@ -133,6 +140,8 @@ class ReplayBuffer:
             "actions": np.zeros((self.capacity, self.T, act_dim), dtype),
         }
         self.n_episodes = 0
+        self.unsaved = []
+        """slot indices written since the last save_buffer (each store() adds one array)"""
 
     @property
     def n_transitions(self):
@@ -160,6 +169,7 @@ class ReplayBuffer:
         slots = self._slots(b)
         for k in KEYS:
             self.data[k][slots] = arrays[k]
+        self.unsaved.append(slots)
 
     def sample(self, batch_size, future_p=0.8, relabel_mask=None, goal_window=None, reward_fn=None,
                rng=None):
@@ -169,9 +179,96 @@ class ReplayBuffer:
         return sample_her_transitions(self.data, batch_size, future_p, relabel_mask, goal_window,
                                       reward_fn, self.rng if rng is None else rng, self.n_episodes)
 
-    def state_dict(self):
-        """Filled part of the buffer as numpy arrays (not part of checkpoints; 1e6 transitions)."""
-        return {k: v[: self.n_episodes].copy() for k, v in self.data.items()}
+
+# ---------------------------------------------------------------------------------- persistence
+# A worker's buffer lives on disk as a folder of chunk files, one per epoch: the slots written
+# in that epoch and their episodes (float32, so the learner sees exactly the stored values).
+# Replaying the chunks in order rebuilds the buffer. Each file is written to a temporary name and
+# renamed, so a stop at any moment leaves only whole chunks. A snapshot of the whole buffer
+# replaces the chunks once they hold more than twice its capacity (disk stays bounded).
+
+def _atomic_savez(path, **arrays):
+    """np.savez to `path` via a temporary file in the same folder and os.replace."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _epoch_files(folder, prefix):
+    """{epoch: path} of the chunk or snapshot files in `folder`."""
+    return {int(f.name[len(prefix):-4]): f for f in folder.glob(f"{prefix}*.npz")}
+
+
+def buffer_meta(buffer, **extra):
+    """What a stored buffer must match to be reloaded: shapes, capacity and the caller's task."""
+    return {"T": buffer.T, "capacity": buffer.capacity,
+            **{f"{k}_shape": list(v.shape[1:]) for k, v in buffer.data.items()}, **extra}
+
+
+def save_buffer(buffer, folder, epoch, meta):
+    """Append the episodes stored since the last save as chunk `epoch`; returns MB written.
+
+    Files of epoch >= `epoch` (left by a run stopped before its checkpoint) are replaced, and
+    files made obsolete by a snapshot of an earlier epoch (whose checkpoint exists by now) removed.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "meta.json").write_text(json.dumps(meta))
+    chunks, snaps = _epoch_files(folder, CHUNK), _epoch_files(folder, SNAPSHOT)
+    for e, f in [*chunks.items(), *snaps.items()]:
+        if e >= epoch:
+            f.unlink()
+    last = max((e for e in snaps if e < epoch), default=-1)
+    for e, f in [*chunks.items(), *snaps.items()]:
+        if e < last or (e == last and f.name.startswith(CHUNK)):
+            f.unlink()
+    slots = np.concatenate(buffer.unsaved) if buffer.unsaved else np.zeros(0, np.int64)
+    slots = np.unique(slots)  # a slot written twice holds its last episode, read from the buffer
+    pending = sum(_chunk_len(f) for e, f in chunks.items() if last < e < epoch)
+    if pending + len(slots) > 2 * buffer.capacity:  # snapshot: the whole filled buffer
+        slots, prefix = np.arange(buffer.n_episodes), SNAPSHOT
+    else:
+        prefix = CHUNK
+    path = folder / f"{prefix}{epoch:05d}.npz"
+    _atomic_savez(path, slots=slots, **{k: v[slots] for k, v in buffer.data.items()})
+    buffer.unsaved = []
+    return path.stat().st_size / 1e6
+
+
+def _chunk_len(path):
+    with np.load(path) as z:
+        return len(z["slots"])
+
+
+def load_buffer(buffer, folder, epoch, meta):
+    """Refill `buffer` from the files of epochs <= `epoch`; returns (episodes restored, message).
+
+    Restores nothing (0 and a sentence saying why) when the folder is missing or was written for
+    another buffer shape, capacity or task (`meta`, see buffer_meta).
+    """
+    folder = Path(folder)
+    if not (folder / "meta.json").is_file():
+        return 0, f"no stored replay buffer in {folder}; it refills from new episodes."
+    saved = json.loads((folder / "meta.json").read_text())
+    if saved != meta:
+        diff = ", ".join(f"{k} {saved.get(k)} != {v}" for k, v in meta.items() if saved.get(k) != v)
+        return 0, f"the stored replay buffer in {folder} does not fit this run ({diff}); it refills."
+    snaps = {e: f for e, f in _epoch_files(folder, SNAPSHOT).items() if e <= epoch}
+    start = max(snaps, default=-1)
+    files = ([snaps[start]] if snaps else []) + [
+        f for e, f in sorted(_epoch_files(folder, CHUNK).items()) if start < e <= epoch]
+    for f in files:
+        with np.load(f) as z:
+            slots = z["slots"]
+            for k in KEYS:
+                buffer.data[k][slots] = z[k]
+            if len(slots):
+                buffer.n_episodes = max(buffer.n_episodes, int(slots.max()) + 1)
+    buffer.unsaved = []
+    return buffer.n_episodes, f"restored {buffer.n_episodes} episodes from {folder}."
 
 
 def _benchmark():
@@ -188,8 +285,10 @@ def _benchmark():
     for fill in (100, 1000, buf.capacity):
         while buf.n_episodes < fill:  # fill in chunks of at most 1000 episodes (memory)
             k = min(1000, fill - buf.n_episodes)
-            buf.store({"obs": rng.random((k, T + 1, 41), np.float32), "ag": rng.random((k, T + 1, G), np.float32),
-                       "g": rng.random((k, T, G), np.float32), "actions": rng.random((k, T, 9), np.float32)})
+            buf.store({"obs": rng.random((k, T + 1, 41), np.float32),
+                       "ag": rng.random((k, T + 1, G), np.float32),
+                       "g": rng.random((k, T, G), np.float32),
+                       "actions": rng.random((k, T, 9), np.float32)})
         n = 2000
         t0 = time.perf_counter()
         for _ in range(n):

@@ -1,8 +1,11 @@
 """Knowledge transfer (KT) from a position-task teacher to a Move Cube on Trajectory Pro student.
 
-Paper section "Knowledge transfer" (FACTS.md section 6, DECISIONS.md "KT" rows). The teacher is a
-DDPG + HER agent trained on the position task (goal g = (x, y, z), G = 3); the student learns the
-Pro task (goal g = (x, y, z, qx, qy, qz, qw), G = 7) with the same 41-D observation and 9-D action.
+Paper section "Knowledge transfer"; the authors' reference code is ddpg_agent_rrc.py of the Pro
+repository (``--teach-mode``), and the README's "Deviations from the reference code" table lists
+where we differ (rows "KT teacher input size", "KT normalizer", "increase action noise early"). The
+teacher is a DDPG + HER agent trained on the position task (goal g = (x, y, z), G = 3); the student
+learns the Pro task (goal g = (x, y, z, qx, qy, qz, qw), G = 7) with the same 41-D observation and
+9-D action.
 
 Modes (``MODES``):
 
@@ -16,15 +19,17 @@ Widening. The teacher's first layer computes h = W [o_n; g_n(xyz)] + b (actor) o
 h = W [o_n; g_n(xyz); a / a_max] + b (critic). The student's first layer gets
 W' = [W_o, W_xyz, 0_{256x4}, (W_a)] with the four zero columns at the goal's quaternion inputs, so
 W' [o_n; g_n(xyz); q_n; (a)] + b = W [o_n; g_n(xyz); (a)] + b for every quaternion q: a fresh
-ACTOR-CRITIC or ACTOR student computes the teacher's function exactly at step 0.
+ACTOR-CRITIC or ACTOR student computes the teacher's function exactly at step 0. (The reference
+code instead needs a teacher that already has a 7-D goal input.)
 
 Normalizers. The teacher's full running statistics (sums, sums of squares, per-dimension counts,
 mean, std) are carried for the shared inputs: all 41 observation dims and the goal's xyz dims; the
 quaternion dims start fresh. ``KTSettings.carry_normalizer=False`` gives the reference behaviour
 (only mean/std copied, so the student's first ``recompute_stats`` replaces them).
 
-"Increase action noise early" (DECISIONS.md): in every KT mode the exploration noise decays
-linearly from noise_eps 0.3 / random_eps 0.4 at epoch 0 to the base values (0.2 / 0.3) at epoch 50.
+"Increase action noise early" (paper, no values given; the reference code has no schedule, one of its
+commits used 0.3 / 0.4 for teacher episodes): in every KT mode the exploration noise decays linearly
+from noise_eps 0.3 / random_eps 0.4 at epoch 0 to the base values (0.2 / 0.3) at epoch 50.
 """
 
 from __future__ import annotations
@@ -33,7 +38,6 @@ import argparse
 import copy
 import sys
 from dataclasses import dataclass, fields
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -43,17 +47,12 @@ import ddpg
 MODES = ("actor-critic", "actor", "collect", "scratch")
 TEACHER_TASK = "position"
 TEACHER_GOAL_DIM = 3
-STUDENT_GOAL_DIM = 7
-NORMALIZER_STAT_KEYS = ("sum", "sumsq", "count")  # carried per dimension
-
-
-class KTError(ValueError):
-    """A teacher checkpoint or KT setting that cannot be used (message is one sentence)."""
+STUDENT_DIMS = {"obs": 41, "goal": 7, "action": 9}  # the Pro task's observation, goal and action sizes
 
 
 @dataclass
 class KTSettings:
-    """Knowledge-transfer settings (defaults: FACTS.md 6.2 schedule, DECISIONS.md)."""
+    """Knowledge-transfer settings (COLLECT defaults: the reference ddpg_agent_rrc.py schedule)."""
 
     carry_normalizer: bool = True
     """carry the teacher's full normalizer state (sums, counts); False = reference: mean/std only"""
@@ -87,7 +86,7 @@ def settings_from(cfg) -> KTSettings:
 
 # ----------------------------------------------------------------------------------- schedules
 def teacher_probability(epoch, s: KTSettings | None = None):
-    """COLLECT: probability that the teacher drives an exploration episode (FACTS.md 6.2).
+    """COLLECT: probability that the teacher drives an exploration episode (reference schedule).
 
     p(e) = 0.9 for e < 50;  0.9 - (e - 50) * 0.8 / 50 for 50 <= e < 100;  0.1 for 100 <= e < 200;
     0 for e >= 200 (epochs counted from 0). Works on a scalar (returns float) or an array.
@@ -95,7 +94,7 @@ def teacher_probability(epoch, s: KTSettings | None = None):
     s = s or KTSettings()
     e = np.asarray(epoch, dtype=np.float64)
     if np.any(e < 0):
-        raise KTError(f"epoch must be >= 0 for the teacher schedule, got {epoch}.")
+        raise ValueError(f"epoch must be >= 0 for the teacher schedule, got {epoch}.")
     span = max(s.teacher_decay_end - s.teacher_decay_start, 1)
     slope = (s.teacher_p_high - s.teacher_p_low) / span
     p = np.select(
@@ -107,7 +106,7 @@ def teacher_probability(epoch, s: KTSettings | None = None):
 
 
 def exploration_noise(epoch, cfg=None, s: KTSettings | None = None) -> tuple[float, float]:
-    """(noise_eps, random_eps) for the exploration episodes of `epoch` in a KT run (DECISIONS.md).
+    """(noise_eps, random_eps) for the exploration episodes of `epoch` in a KT run ("increase noise early").
 
     With f = min(epoch / noise_decay_epochs, 1):
     noise_eps(e) = 0.3 + f (base_noise - 0.3),  random_eps(e) = 0.4 + f (base_random - 0.4),
@@ -122,20 +121,17 @@ def exploration_noise(epoch, cfg=None, s: KTSettings | None = None) -> tuple[flo
     if not s.early_noise or not is_kt:
         return base_noise, base_random
     if epoch < 0:
-        raise KTError(f"epoch must be >= 0 for the noise schedule, got {epoch}.")
+        raise ValueError(f"epoch must be >= 0 for the noise schedule, got {epoch}.")
     f = min(epoch / max(s.noise_decay_epochs, 1), 1.0)
     return (s.noise_eps_start + f * (base_noise - s.noise_eps_start),
             s.random_eps_start + f * (base_random - s.random_eps_start))
-
-
-noise_schedule = exploration_noise  # the name train.py's contract section uses
 
 
 def teacher_episodes(epoch, n: int, rng: np.random.Generator, s: KTSettings | None = None):
     """COLLECT: which of `n` exploration episodes the teacher drives, and which of those greedily.
 
     Per episode draw u ~ U(0, 1): the teacher drives it iff u < p_teacher(epoch); a teacher episode
-    is deterministic (no exploration noise) with probability 0.05 (FACTS.md 6.2).
+    is deterministic (no exploration noise) with probability 0.05 (as the reference code).
     Returns (teacher bool[n], deterministic bool[n]); deterministic implies teacher.
     """
     s = s or KTSettings()
@@ -153,7 +149,7 @@ def widen_first_layer(linear_state: dict, insert_at: int, n_new: int) -> dict:
     """
     w = torch.as_tensor(linear_state["weight"])
     if not 0 <= insert_at <= w.shape[1]:
-        raise KTError(f"cannot insert inputs at {insert_at} into a layer with {w.shape[1]} inputs.")
+        raise ValueError(f"cannot insert inputs at {insert_at} into a layer with {w.shape[1]} inputs.")
     zeros = torch.zeros(w.shape[0], n_new, dtype=w.dtype)
     out = dict(linear_state)
     out["weight"] = torch.cat([w[:, :insert_at], zeros, w[:, insert_at:]], dim=1)
@@ -163,8 +159,6 @@ def widen_first_layer(linear_state: dict, insert_at: int, n_new: int) -> dict:
 def widen_network(state: dict, insert_at: int, n_new: int, prefix: str = "net.0.") -> dict:
     """A copy of an Actor/Critic state dict whose first layer (`net.0`) is widened (zero columns)."""
     first = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-    if "weight" not in first:
-        raise KTError(f"teacher network has no first layer '{prefix}weight'; is it a ddpg.py network?")
     wide = widen_first_layer(first, insert_at, n_new)
     out = {k: v.clone() if torch.is_tensor(v) else copy.deepcopy(v) for k, v in state.items()}
     out.update({prefix + k: v for k, v in wide.items()})
@@ -178,20 +172,14 @@ def transfer_normalizer(norm: ddpg.Normalizer, teacher_state: dict, n_shared: in
     carry_full (our default): total sum, sum of squares and per-dimension count of dims [:n_shared]
     come from the teacher, so mean = sum / count and std = sqrt(max(eps^2, sumsq / count - mean^2))
     equal the teacher's and later updates continue the teacher's running averages.
-    Otherwise (reference behaviour, FACTS.md 6.2): only mean and std are overwritten; the sums stay
+    Otherwise (reference behaviour, ddpg_agent_rrc.py): only mean and std are overwritten; the sums stay
     fresh (count 1), so the student's first recompute_stats() replaces them with its own data.
     Dimensions >= n_shared keep the student's fresh state (mean 0, std 1).
     """
     if carry_full:
         state = norm.state_dict()
-        for k in NORMALIZER_STAT_KEYS:
-            if k not in teacher_state:
-                raise KTError(f"the teacher's normalizer state has no '{k}'; the checkpoint is not "
-                              "from ddpg.py.")
+        for k in ("sum", "sumsq", "count"):  # sizes checked by ddpg.load_checkpoint
             src = np.asarray(teacher_state[k], dtype=np.float64).reshape(-1)
-            if src.size < n_shared:
-                raise KTError(f"the teacher's normalizer has {src.size} dims but {n_shared} are "
-                              "shared; the checkpoint does not match its dims.")
             state[k] = np.array(state[k], dtype=np.float64)
             state[k][:n_shared] = src[:n_shared]
         norm.load_state_dict(state)
@@ -205,61 +193,16 @@ def transfer_normalizer(norm: ddpg.Normalizer, teacher_state: dict, n_shared: in
 
 
 # ----------------------------------------------------------------------------------- teachers
-def _kt_agent_dims(agent) -> dict:
-    """{'obs', 'goal', 'action'} of a ddpg.DDPG agent."""
-    return {k: int(v) for k, v in agent.dims.items()}
+def load_teacher(path_or_ckpt, student_dims: dict | None = None, student_max_action: float | None = None,
+                 what: str = "teacher") -> dict:
+    """Load a teacher checkpoint (path or dict) and refuse it (ddpg.UsageError) if it cannot teach.
 
-
-def check_teacher(ckpt: dict, student_dims: dict | None = None,
-                  student_max_action: float | None = None) -> None:
-    """Refuse (KTError, one sentence saying what differs) a teacher that cannot teach the student.
-
-    The teacher must be a ddpg.py checkpoint of the position task (3-D goal) whose observation and
-    action sizes (and max_action) equal the student's (41 and 9 for the Pro task).
+    The teacher must be a checkpoint of the position task (3-D goal) whose observation and action
+    sizes (and max_action) equal the student's (41 and 9 for the Pro task); `what` names it in messages.
     """
-    if not isinstance(ckpt, dict) or ckpt.get("format") != "ddpg-her-v1":
-        raise KTError("the teacher file is not a ddpg-her-v1 checkpoint; pass a checkpoint written by "
-                      "train.py --task position.")
-    task = ckpt.get("task")
-    if task != TEACHER_TASK:
-        raise KTError(f"the teacher checkpoint is for task {task!r}, but knowledge transfer needs a "
-                      "position-task teacher; pass a checkpoint trained with --task position.")
-    dims = ckpt.get("dims") or {}
-    student_dims = student_dims or {"obs": 41, "goal": STUDENT_GOAL_DIM, "action": 9}
-    if dims.get("goal") != TEACHER_GOAL_DIM:
-        raise KTError(f"the teacher has a {dims.get('goal')}-D goal but a position-task teacher has a "
-                      f"{TEACHER_GOAL_DIM}-D goal; pass a position-task checkpoint.")
-    for key, what in (("obs", "observation"), ("action", "action")):
-        if dims.get(key) != student_dims[key]:
-            raise KTError(f"the teacher's {what} has {dims.get(key)} dims but the student's has "
-                          f"{student_dims[key]}; the teacher must use the same {what} layout.")
-    if student_max_action is not None and not np.isclose(ckpt.get("max_action", np.nan),
-                                                         student_max_action):
-        raise KTError(f"the teacher's max_action is {ckpt.get('max_action')} but the student's is "
-                      f"{student_max_action}; both must use the same action bounds.")
-    for net, n_in in (("actor", dims["obs"] + dims["goal"]),
-                      ("critic", dims["obs"] + dims["goal"] + dims["action"])):
-        w = (ckpt.get(net) or {}).get("net.0.weight")
-        if w is None or tuple(w.shape)[1] != n_in:
-            raise KTError(f"the teacher's {net} first layer does not take {n_in} inputs as its dims "
-                          "say; the checkpoint is corrupt or not from ddpg.py.")
-    if student_dims["goal"] != STUDENT_GOAL_DIM:
-        raise KTError(f"the student has a {student_dims['goal']}-D goal but knowledge transfer builds a "
-                      f"Pro-task student ({STUDENT_GOAL_DIM}-D goal); make the agent with --task pro.")
-
-
-def load_teacher(path_or_ckpt, student_dims: dict | None = None,
-                 student_max_action: float | None = None) -> dict:
-    """Load a teacher checkpoint (path or dict) and refuse it if it cannot teach (`check_teacher`)."""
-    if isinstance(path_or_ckpt, dict):
-        ckpt = path_or_ckpt
-    else:
-        try:
-            ckpt = ddpg.load_checkpoint(path_or_ckpt)
-        except ddpg.CheckpointError as e:
-            raise KTError(str(e)) from None
-    check_teacher(ckpt, student_dims, student_max_action)
-    return ckpt
+    sd = student_dims or STUDENT_DIMS
+    return ddpg.load_checkpoint(path_or_ckpt, what=what, task=TEACHER_TASK, max_action=student_max_action,
+                                dims={"obs": sd["obs"], "goal": TEACHER_GOAL_DIM, "action": sd["action"]})
 
 
 class Teacher:
@@ -267,7 +210,7 @@ class Teacher:
 
     Uses its own fixed normalizers (never updated). `act` mirrors ``ddpg.DDPG.act``: with exploration,
     a = clip(pi_T + noise_eps a_max N(0, I), +-a_max), replaced by U(-a_max, a_max)^9 with probability
-    random_eps (FACTS.md 4.6); so train.py can let either the teacher or the student drive.
+    random_eps (reference _select_actions); so train.py can let either the teacher or the student drive.
     """
 
     def __init__(self, ckpt: dict):
@@ -312,17 +255,21 @@ def build_student(mode: str, teacher_ckpt, agent, s: KTSettings | None = None):
     """
     s = s or KTSettings()
     if mode not in MODES:
-        raise KTError(f"unknown KT mode {mode!r}; choose one of {', '.join(MODES)}.")
+        raise ddpg.UsageError(f"unknown KT mode {mode!r}; choose one of {', '.join(MODES)}.")
     if mode == "scratch":
         return None
     if teacher_ckpt is None:
-        raise KTError(f"KT mode {mode!r} needs a teacher; pass --teacher CKPT (a position-task "
-                      "checkpoint).")
-    dims = _kt_agent_dims(agent)
-    ckpt = load_teacher(teacher_ckpt, dims, getattr(agent, "max_action", None))
+        raise ddpg.UsageError(f"KT mode {mode!r} needs a teacher; pass --teacher CKPT (a position-task "
+                              "checkpoint).")
+    dims = agent.dims
+    if dims["goal"] != STUDENT_DIMS["goal"]:
+        raise ddpg.UsageError(f"the student has a {dims['goal']}-D goal but knowledge transfer builds a "
+                              f"Pro-task student ({STUDENT_DIMS['goal']}-D goal); "
+                              "make the agent with --task pro.")
+    ckpt = load_teacher(teacher_ckpt, dims, agent.max_action)
     if mode == "collect":
         return Teacher(ckpt)
-    obs, g_t, n_new = dims["obs"], TEACHER_GOAL_DIM, STUDENT_GOAL_DIM - TEACHER_GOAL_DIM
+    obs, g_t, n_new = dims["obs"], TEACHER_GOAL_DIM, STUDENT_DIMS["goal"] - TEACHER_GOAL_DIM
     nets = [("actor", "actor_target")] + ([("critic", "critic_target")] if mode == "actor-critic"
                                           else [])
     for name, target in nets:
@@ -330,8 +277,9 @@ def build_student(mode: str, teacher_ckpt, agent, s: KTSettings | None = None):
         try:
             getattr(agent, name).load_state_dict(wide)
         except RuntimeError:
-            raise KTError(f"the teacher's {name} has a different architecture (hidden sizes) from the "
-                          "student's; both must be ddpg.py networks of the same size.") from None
+            raise ddpg.UsageError(f"the teacher's {name} has a different architecture (hidden sizes) "
+                                  "from the student's; both must be ddpg.py networks of the same "
+                                  "size.") from None
         getattr(agent, target).load_state_dict(getattr(agent, name).state_dict())
     transfer_normalizer(agent.o_norm, ckpt["o_norm"], obs, s.carry_normalizer)
     transfer_normalizer(agent.g_norm, ckpt["g_norm"], g_t, s.carry_normalizer)
@@ -341,8 +289,8 @@ def build_student(mode: str, teacher_ckpt, agent, s: KTSettings | None = None):
 # ----------------------------------------------------------------------------------- inspection
 def network_origin(agent, teacher_ckpt: dict) -> dict:
     """Which parts of `agent` equal the (widened) teacher's: {name: True if from the teacher}."""
-    obs = _kt_agent_dims(agent)["obs"]
-    n_new = STUDENT_GOAL_DIM - TEACHER_GOAL_DIM
+    obs = agent.dims["obs"]
+    n_new = STUDENT_DIMS["goal"] - TEACHER_GOAL_DIM
     out = {}
     for name, src in (("actor", "actor"), ("actor_target", "actor"), ("critic", "critic"),
                       ("critic_target", "critic")):
@@ -394,7 +342,7 @@ def fresh_student(teacher_ckpt: dict, seed: int = 0):
     """A freshly initialised Pro-task DDPG student (41-D obs, 7-D goal, 9-D action) for inspection."""
     torch.manual_seed(seed)
     dims = teacher_ckpt["dims"]
-    return ddpg.DDPG(dims["obs"], STUDENT_GOAL_DIM, dims["action"], float(teacher_ckpt["max_action"]),
+    return ddpg.DDPG(dims["obs"], STUDENT_DIMS["goal"], dims["action"], float(teacher_ckpt["max_action"]),
                      ddpg.DDPGConfig())  # reward_bounds only clamp updates, never run here
 
 
@@ -414,11 +362,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     if args.states < 1:
         p.error("--states must be >= 1.")
-    if not Path(args.teacher).is_file():
-        p.error(f"teacher checkpoint {args.teacher} does not exist; pass a file written by train.py.")
     try:
         ckpt = load_teacher(args.teacher)
-    except KTError as e:
+    except ddpg.UsageError as e:
         p.error(str(e))
     rng = np.random.default_rng(args.seed)
     obs, g = sample_states(args.states, args.source, rng, ckpt)

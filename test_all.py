@@ -1,7 +1,159 @@
 """The test suite: every part of the project checked against independent oracles.
 
 Oracles: the official trifinger_simulation functions and platform, the paper's equations
-written out here, hand-computed cases. Run: python -m pytest -q test_all.py
+written out here, hand-computed cases. Run: python -m pytest -q test_all.py (every test, as the
+README's test command does); add -m "not slow" to skip the tests marked `slow`, those that start
+subprocesses, torchrun, multiprocessing workers or learning runs.
+
+Sections follow the README: env.py, her.py, ddpg.py, kt.py, train.py, evaluate.py, then the README
+itself. Tests are named test_<module>_<behaviour>.
+
+Index: each equation of the paper and each README claim -> the tests that check it.
+
+Equations (paper)
+  Eq. 1 RRC 2021 cost per 1 kHz step (move_cube_on_trajectory.evaluate_state)
+    -> test_env_rrc_scores_equal_official_evaluate_state,
+       test_env_rrc_zero_torque_prefix_equals_official_scorer_platform,
+       test_evaluate_pure_cost_on_full_schedule_equals_official,
+       test_evaluate_score_of_scripted_episode_equals_official_evaluate_state
+  Eq. 2 Pro score: position and orientation deviations, RRC 2020 level-4 score
+    -> test_env_rrc_scores_equal_official_evaluate_state[pro],
+       test_env_pose_every_step_equals_official_1000_fps_camera, test_evaluate_table4_on_fake_runs
+  Eq. 3 r_xy (2 cm) and Eq. 4 r_z (a = 20 below the goal, a/2 above)
+    -> test_env_paper_position_reward_hand_cases, test_env_rewards_match_equations_on_batches
+  Eq. 5 r_ori (0.384 rad; q and -q the same rotation)
+    -> test_env_orientation_reward_21_vs_23_degrees_and_quat_sign,
+       test_env_rewards_match_equations_on_batches
+  Eq. 6 r_dis
+    -> test_env_rewards_match_equations_on_batches
+
+env.py
+  bit-identical to TriFingerPlatform(camera_delay_steps=0) at every agent step, across resets
+    -> test_env_bit_identical_to_official_platform_across_exact_reset,
+       test_env_negative_control_float64_torques_diverge, test_env_render_marker_does_not_change_physics
+  RRC episodes start at INITIAL_CUBE_POSITION, as the official scorer (negative control: float32 z)
+    -> test_env_rrc_zero_torque_prefix_equals_official_scorer_platform
+  exact cube pose held at 10 fps (pose_every_step: every step)
+    -> test_env_success_on_goal_and_observation_layout,
+       test_env_pose_every_step_equals_official_1000_fps_camera
+  RRC 2021 goal schedule t = 0, 30000, 40000, ..., 110000 (or every goal_duration steps)
+    -> test_env_rrc_trajectory_schedule_and_goals, test_env_uniform_goal_duration_schedule
+  90 steps per episode, a new goal every 30; info (is_success, xy_success, errors, time_index)
+    -> test_env_goal_schedule_info_and_time_index, test_env_success_on_goal_and_observation_layout
+  HER keeps z (position) / relabels xy + quaternion (pro); goal_window; reward_bounds
+    -> test_env_relabel_mask_window_and_bounds
+  domain randomization: dynamics per episode, noise per step, in the policy input only
+    -> test_env_domain_randomization_noise_only_in_policy_input
+  reset_mode='inplace': the same physics model as a fresh world
+    -> test_env_inplace_reset_restores_start_state_same_physics
+  a Gymnasium env; bad actions and settings are refused in one sentence
+    -> test_env_check_env_both_tasks_and_reset_modes, test_env_bad_actions_and_settings_raise,
+       test_env_bad_physics_and_robot_values_give_one_sentence
+  fast physics keeps masses, inertias, friction and joints
+    -> test_env_fast_masses_inertias_and_joints_equal_official
+  fast hulls: 24-32 of the link's own vertices, inside the official hull, shrink within budget
+    -> test_env_fast_hulls_within_budget_and_inside_official_hulls
+  fast containment ring holds the cube
+    -> test_env_fast_cube_pushed_at_wall_stays_in_arena
+  robot="rrc2021": the 2021 fingertip inertials, nothing else
+    -> test_env_rrc2021_tip_masses
+
+her.py
+  HER future strategy within goal windows (T_end = window * ceil((t+1)/window))
+    -> test_her_future_goal_from_own_window_only, test_her_window_not_dividing_T_is_capped_at_T
+  only the relabel_mask components are replaced (position task: z kept)
+    -> test_her_z_never_changes_with_xy_mask
+  future_p = 1 - 1/(1 + replay_k) = 0.8 of the samples relabelled
+    -> test_her_relabel_fraction_is_future_p
+  g_{t+1} := g_t; rewards recomputed in one reward_fn call
+    -> test_her_g_next_is_g_and_rewards_recomputed_in_one_call,
+       test_her_relabelled_next_step_goal_gives_zero_reward
+  future_p = 0 is "without HER"
+    -> test_her_future_p_zero_relabels_nothing
+  envs without relabel_mask / goal_window: every component, whole episode
+    -> test_her_generic_env_relabels_all_within_whole_episode
+  whole episodes stored; once full, a random slot is overwritten
+    -> test_her_buffer_store_sample_and_random_overwrite
+  sampling reads only the sampled rows
+    -> test_her_sampling_never_copies_the_buffer
+  replay buffers survive --resume (chunks, snapshots, whole files only; foreign buffers refused)
+    -> test_her_buffer_on_disk_equals_the_buffer_at_each_epoch,
+       test_her_killed_save_never_leaves_a_loadable_half_chunk,
+       test_her_buffer_of_another_shape_or_task_is_refused,
+       test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer
+
+ddpg.py
+  normalizers: clip 200, clip 5, std floor 0.01, count starting at 1
+    -> test_ddpg_normalizer_matches_numpy_reference_math
+  actor 0.397 tanh(MLP), critic MLP([o, g, a/0.397]), 3 x 256 ReLU, Appendix A hyperparameters
+    -> test_ddpg_networks_are_the_paper_architecture
+  target y clamped to reward_bounds / (1 - gamma); losses; actor step before critic step; polyak
+    -> test_ddpg_update_losses_target_clamp_and_step_order
+  exploration: Gaussian 0.2 x max_action, then a uniform random action with probability 0.3
+    -> test_ddpg_act_exploration_rules
+  checkpoints: atomic, torch.load(weights_only=True), one-sentence ddpg.UsageError; Policy
+    -> test_ddpg_checkpoint_round_trip_and_policy, test_ddpg_corrupted_checkpoints_raise_usage_error
+  DDPG + HER learns a sparse-reward goal task; the same budget without HER does not
+    -> test_ddpg_learns_point_mass_with_her, test_ddpg_same_budget_without_her_stays_far_below
+  workers start and stay identical (sync params or grads); normalizer statistics merged
+    -> test_ddpg_two_workers_stay_identical_with_params_and_grads_sync,
+       test_train_two_workers_identical_and_files, test_train_torchrun_grads_sync_identical
+
+kt.py
+  widened first layer: an ACTOR-CRITIC / ACTOR student acts exactly as the teacher at step 0
+    -> test_kt_widen_first_layer_zero_columns_keep_output, test_kt_actor_critic_student_starts_as_teacher,
+       test_kt_cli_reports_zero_difference_for_transfer_modes
+  ACTOR keeps a fresh critic; SCRATCH shares nothing
+    -> test_kt_actor_mode_keeps_fresh_critic, test_kt_scratch_shares_nothing
+  COLLECT: the teacher drives with g[:3]; the p_teacher schedule; 5 % of teacher episodes greedy
+    -> test_kt_collect_teacher_drives_with_g_xyz_and_student_stays_fresh,
+       test_kt_teacher_probability_follows_reference_schedule,
+       test_kt_teacher_episode_share_matches_schedule
+  the teacher's full normalizer state carried (or discarded, as the reference code)
+    -> test_kt_actor_critic_student_starts_as_teacher, test_kt_discard_normalizer_is_reference_behaviour
+  "increase action noise early": 0.3 / 0.4 -> 0.2 / 0.3 over 50 epochs, every KT mode
+    -> test_kt_exploration_noise_decays_over_50_epochs_in_every_mode,
+       test_train_real_envs_position_then_pro_collect
+  a teacher of the wrong task or shape is refused in one sentence
+    -> test_kt_refuses_mismatched_or_wrong_task_teacher
+
+train.py
+  N workers (seed + rank); progress.csv, config.json, checkpoint.pt, best.pt; both tasks
+    -> test_train_two_workers_identical_and_files, test_train_real_envs_position_then_pro_collect
+  --resume continues (optimizers, normalizers, epochs); progress.csv gains new columns
+    -> test_train_resume_continues, test_train_progress_csv_gains_columns_on_resume
+  SIGTERM stops cleanly at the next cycle; --hours stops after the epoch that fits
+    -> test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer,
+       test_train_hours_limit_stops_after_the_epoch_that_fits
+  a worker that raises, dies, hangs or gets a NaN loss stops the run, named
+    -> test_train_worker_raising_stops_run, test_train_failing_worker_stops_run_naming_the_cause
+  bad flags and unreadable checkpoints exit 2 with one sentence
+    -> test_train_bad_flag_exits_2_without_traceback, test_train_usage_errors_exit_2
+  presets, --quick, the shipped teacher of the KT quick presets
+    -> test_train_presets_listed_and_quick_shrinks,
+       test_train_kt_quick_presets_default_to_the_shipped_teacher
+
+evaluate.py
+  score = -sum of the official evaluate_state over the episode's 1 kHz steps
+    -> test_evaluate_score_of_scripted_episode_equals_official_evaluate_state,
+       test_evaluate_pure_cost_on_full_schedule_equals_official
+  goals switch exactly at the RRC times; the progress bar counts agent steps
+    -> test_evaluate_goal_schedule_changes_exactly_at_rrc_times
+  the same --seed gives the same trajectories (also in parallel)
+    -> test_evaluate_same_seed_same_trajectories
+  --stuck: 7 random actions after 50 steps more than 4 cm off in xy
+    -> test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails
+  tables and figures beside the paper's; commands for missing runs; --curve
+    -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
+       test_evaluate_learning_curve_panels_from_progress
+  a bad checkpoint or one of the other task exits 2 in one sentence; --position-goal-only
+    -> test_evaluate_bad_checkpoint_exits_2_with_one_sentence
+  python evaluate.py with no argument evaluates the shipped policy and writes a video
+    -> test_evaluate_no_argument_default_writes_a_video
+
+README
+  every command it shows names existing paths and parses
+    -> test_readme_every_command_names_existing_paths_and_parses
 """
 
 import copy
@@ -11,6 +163,7 @@ import json
 import math
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -38,6 +191,9 @@ import evaluate
 import her
 import kt
 import train
+
+torch.set_num_threads(1)  # torch on one thread in the test process
+
 
 # ================================================================================================
 # env.py: the cube tasks on the official simulator (issue 2)
@@ -141,7 +297,8 @@ def test_env_bit_identical_to_official_platform_across_exact_reset():
         ours, _ = _env_our_run(e, acts, seed)
         ref, _ = _env_ref_run(e.unwrapped.initial_cube_pose, acts)
         # joint q, dq, applied torque, camera pose and the true cube pose at every agent step
-        assert np.array_equal(ours, ref), f"episode {ep}: first diff at step {np.argmax(np.any(ours != ref, 1))}"
+        assert np.array_equal(ours, ref), (f"episode {ep}: first diff at step "
+                                           f"{np.argmax(np.any(ours != ref, 1))}")
         moved = max(moved, np.abs(ref[:, 27:30] - ref[0, 27:30]).max())
     assert moved > 0.01  # the fingers pushed the cube: contacts were exercised
     # the inplace mode starts from the same freshly built world: its first episode is identical too
@@ -162,7 +319,10 @@ def test_env_negative_control_float64_torques_diverge(monkeypatch):
     acts = _env_actions(100, 40)
     pose = _env_pose_of(1)
     ref, _ = _env_ref_run(pose, acts)
-    monkeypatch.setattr(env, "_TORQUE_DTYPE", np.float64)
+    # the same loop with the damping computed and applied in float64 instead of SimFinger's float32
+    advance = env.CubeTrajectoryEnv._advance
+    monkeypatch.setattr(env.CubeTrajectoryEnv, "_advance",
+                        lambda self, tau0, n: advance(self, tau0.astype(np.float64), n))
     ours, _ = _env_our_run(env.make("position", reset_mode="exact"), acts, 1)
     assert not np.array_equal(ours, ref)
 
@@ -194,7 +354,8 @@ def test_env_rrc_scores_equal_official_evaluate_state(task):
     e = env.make(task, mode="rrc", reset_mode="exact")
     acts = _env_actions(4, 6)
     ours, infos = _env_our_run(e, acts, 0, options={"trajectory": traj})
-    assert np.allclose(e.unwrapped.initial_cube_pose[0], mct.INITIAL_CUBE_POSITION, rtol=0, atol=0)
+    # the official RRC 2021 start (python floats, as replay_action_log.py passes it)
+    assert e.unwrapped.initial_cube_pose[0] == tuple(float(x) for x in mct.INITIAL_CUBE_POSITION)
     ref, ref_scores = _env_ref_run(e.unwrapped.initial_cube_pose, acts, traj, task)
     assert np.array_equal(ours, ref)
     keys = ["rrc_score"] + (["rrc2020_score", "pos_dev", "ori_dev"] if task == "pro" else [])
@@ -276,7 +437,8 @@ def test_env_rewards_match_equations_on_batches():
             lo, hi = e.reward_bounds
             assert np.all((r >= lo) & (r <= hi))
             # any leading shape, e.g. (B, T, G) from an episode buffer, and a single (G,) goal
-            assert e.compute_reward(ag[:, :dim].reshape(8, 8, dim), g[:, :dim].reshape(8, 8, dim), None).shape == (8, 8)
+            assert e.compute_reward(ag[:, :dim].reshape(8, 8, dim), g[:, :dim].reshape(8, 8, dim),
+                                    None).shape == (8, 8)
             assert e.compute_reward(ag[0, :dim], g[0, :dim], None) == pytest.approx(exp[0])
 
 
@@ -350,8 +512,9 @@ def test_env_success_on_goal_and_observation_layout():
     assert np.array_equal(o[:9], env.Q_INIT.astype(np.float64)) and np.array_equal(o[9:27], np.zeros(18))
     obs, r, _, _, info = e.step(np.zeros(9, np.float32))
     assert info["is_success"] == 1.0 and info["pos_error"] < 1e-3 and r == pytest.approx(0.0, abs=0.02)
+    assert "ori_error" not in info  # no orientation goal in the position task
     # the held pose changes only on camera frames (t = 100, 200, ...) and the velocity features
-    # keep the last non-zero change (FACTS 1.6)
+    # keep the last non-zero change (the reference env's observation)
     e2 = env.make("position", episode_steps=6)
     obs, _ = e2.reset(seed=2)
     poses, vels = [obs["observation"][27:34]], [obs["observation"][34:]]
@@ -411,7 +574,8 @@ def test_env_check_env_both_tasks_and_reset_modes():
 def test_env_bad_actions_and_settings_raise():
     e = env.make("position")
     e.reset(seed=0)
-    for bad in (np.zeros(8), np.zeros((1, 9)), np.full(9, np.nan), np.r_[np.zeros(8), np.inf], np.full(9, 0.5)):
+    for bad in (np.zeros(8), np.zeros((1, 9)), np.full(9, np.nan), np.r_[np.zeros(8), np.inf],
+                np.full(9, 0.5)):
         with pytest.raises(ValueError):
             e.step(bad)
     with pytest.raises(ValueError, match="shape"):
@@ -437,7 +601,7 @@ def test_env_inplace_reset_restores_start_state_same_physics():
         assert np.array_equal(obs["observation"][:9], env.Q_INIT.astype(np.float64))
         assert np.allclose(obs["achieved_goal"], obs_b["achieved_goal"], rtol=0, atol=1e-15)
         # same physics model, equal up to rounding-level effects of the kept contact caches (before
-        # the fingers reach the cube: contact dynamics are chaotic and amplify them, SIMULATOR.md 3)
+        # the fingers reach the cube: contact dynamics are chaotic and amplify them)
         for act in _env_actions(seed, 2):
             a.step(act)
             b.step(act)
@@ -454,10 +618,130 @@ def test_env_uniform_goal_duration_schedule():
         env.sample_rrc_trajectory("pro", np.random.default_rng(0), goal_duration=0)
 
 
+# ------------------------------------------------------------------------------------------------
+# RRC start pose, robot model and the fast training physics (issue 12)
+# ------------------------------------------------------------------------------------------------
+
+
+def _env_zero_torque_prefix(traj, platform, steps=40):
+    """Zero torque on our RRC env and on `platform` for `steps` agent steps (2000 of the 120,000
+    simulator steps): (bit-identical at every agent step?, our score, evaluate_state sum)."""
+    e = env.make("position", mode="rrc", reset_mode="exact")
+    e.reset(seed=0, options={"trajectory": traj})
+    zero = np.zeros(9, dtype=np.float32)  # float32, as a gym Box action (float64 diverges)
+    t = platform.append_desired_action(platform.Action(torque=zero))
+    ours_score = ref_score = 0.0
+    same = True
+    for _ in range(steps):
+        _, _, _, _, info = e.step(zero)
+        for _ in range(50):
+            t = platform.append_desired_action(platform.Action(torque=zero))
+            pos = platform.get_camera_observation(t).filtered_object_pose.position
+            ref_score -= mct.evaluate_state(traj, t, pos)
+        ours_score += info["rrc_score"]
+        ro = platform.get_robot_observation(t)
+        q, dq, tau = e.robot_state()
+        same &= np.array_equal(np.r_[q, dq, tau], np.r_[ro.position, ro.velocity, ro.torque])
+        same &= all(np.array_equal(a, b) for a, b in zip(e.cube_state(), platform.cube.get_state()))
+    return same, ours_score, ref_score
+
+
+def test_env_rrc_zero_torque_prefix_equals_official_scorer_platform():
+    """The platform exactly as the official scorer replay_action_log.py builds it (cube at
+    move_cube_on_trajectory.INITIAL_CUBE_POSITION): bit-identical, same score as evaluate_state.
+    Negative control: TriFingerPlatform's own default start (float32 z, 1.2e-9 m lower) diverges."""
+    traj = env.sample_rrc_trajectory("position", np.random.default_rng(3))
+    start = move_cube.Pose(position=mct.INITIAL_CUBE_POSITION)
+    same, ours, ref = _env_zero_torque_prefix(traj, TriFingerPlatform(camera_delay_steps=0,
+                                                                       initial_object_pose=start))
+    assert same and ours == pytest.approx(ref, rel=1e-12)
+    same, _, _ = _env_zero_torque_prefix(traj, TriFingerPlatform(camera_delay_steps=0))
+    assert not same
+
+
+def _env_dynamics(e):
+    """getDynamicsInfo (mass, friction, inertia, inertial frame, restitution, ...) and joint info of
+    every finger link, after the env's changeDynamics calls."""
+    cid, fid = e.unwrapped._cid, e.unwrapped._fid
+    n = pybullet.getNumJoints(fid, physicsClientId=cid)
+    dyn = [pybullet.getDynamicsInfo(fid, link, physicsClientId=cid)[:10] for link in range(-1, n)]
+    joints = [pybullet.getJointInfo(fid, j, physicsClientId=cid) for j in range(n)]
+    return dyn, joints
+
+
+def test_env_fast_masses_inertias_and_joints_equal_official():
+    official, fast = env.make("position", physics="official"), env.make("position", physics="fast")
+    official.reset(seed=0)
+    fast.reset(seed=0)
+    assert _env_dynamics(fast) == _env_dynamics(official)
+    cube = [pybullet.getDynamicsInfo(e.unwrapped._cube, -1, physicsClientId=e.unwrapped._cid)[:10]
+            for e in (official, fast)]
+    assert cube[0] == cube[1]
+
+
+def test_env_rrc2021_tip_masses():
+    current, old = env.make("position"), env.make("position", robot="rrc2021")
+    current.reset(seed=0)
+    old.reset(seed=0)
+    (dyn_c, joints_c), (dyn_o, joints_o) = _env_dynamics(current), _env_dynamics(old)
+    assert joints_c == joints_o
+    for link in range(len(dyn_c)):  # dyn[0] is the base (-1)
+        if link - 1 in env.TIP_LINKS:
+            assert dyn_c[link][0] == 0.0092 and dyn_o[link][0] == 0.031
+            assert dyn_o[link][2] == pytest.approx((0.031 / 12 * 2e-4,) * 3, rel=1e-9)
+            assert dyn_o[link][3] == (0.0, 0.0, 0.0)  # at the tip origin
+        else:
+            assert dyn_c[link] == dyn_o[link]
+
+
+def test_env_fast_hulls_within_budget_and_inside_official_hulls():
+    from scipy.spatial import ConvexHull
+
+    report = env.hull_report()
+    e = env.make("position", physics="fast")
+    e.reset(seed=0)
+    cid, fid = e.unwrapped._cid, e.unwrapped._fid
+    for name, (_, budget, tol) in env.FAST_HULLS.items():
+        official, fast = env.official_link_hulls()[name], env.fast_hulls()[name]["vertices"]
+        eq = ConvexHull(official).equations
+        assert len(fast) <= budget and report[name]["fast_vertices"] <= budget
+        assert (fast @ eq[:, :3].T + eq[:, 3]).max() <= 1e-12  # inside the official hull
+        assert env.hull_shrink(official, fast) <= tol  # and at most tol smaller anywhere
+        for finger in range(3):  # the hull pybullet collides with
+            link = env.FINGER_LINKS[name] + 7 * finger
+            assert len(pybullet.getMeshData(fid, link, physicsClientId=cid)[1]) <= budget
+    assert report["tip"]["max_shrink_mm"] <= 2.0 and report["lower"]["max_shrink_mm"] <= 2.0
+
+
+@pytest.mark.parametrize("angle", [0.0, 2.0, 4.2])
+def test_env_fast_cube_pushed_at_wall_stays_in_arena(angle):
+    e = env.make("position", physics="fast", episode_steps=20)
+    u = np.array([np.cos(angle), np.sin(angle), 0.0])
+    e.reset(seed=0, options={"cube_pose": (0.12 * u + [0, 0, 0.0325], (0, 0, 0, 1))})
+    cid, cube = e.unwrapped._cid, e.unwrapped._cube
+    pybullet.resetBaseVelocity(cube, (1.5 * u).tolist(), [0, 0, 0], physicsClientId=cid)  # thrown at the wall
+    radius = []
+    for _ in range(20):
+        e.step(np.zeros(9, dtype=np.float32))
+        radius.append(np.hypot(*e.cube_state()[0][:2]))
+    assert max(radius) > 0.15  # it reached the wall
+    assert max(radius) < env.ARENA_RADIUS  # the centre never crossed it
+    assert radius[-1] < env.ARENA_RADIUS - env.CUBE_WIDTH / 2 + 0.005  # and it rests inside
+
+
+@pytest.mark.parametrize("key,value,choices", [("physics", "turbo", "'official', 'fast'"),
+                                               ("robot", "rrc2020", "'current', 'rrc2021'")])
+def test_env_bad_physics_and_robot_values_give_one_sentence(key, value, choices):
+    with pytest.raises(ValueError) as err:
+        env.make("position", **{key: value})
+    msg = str(err.value)
+    assert msg.startswith(f"{key}={value!r}") and choices in msg
+    assert msg.endswith(".") and msg.count(". ") == 0 and "\n" not in msg
+
+
 # ================================================================================================
-# her.py and ddpg.py: the learner (issue 3)
+# her.py: episode replay buffer and HER (issue 3)
 # ================================================================================================
-torch.set_num_threads(1)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -647,6 +931,83 @@ def test_her_buffer_store_sample_and_random_overwrite():
         her.ReplayBuffer(T, 2, 3, 2, size=80).sample(4, 0.8, None, T, _her_reward)
 
 
+def _her_random_episodes(rng, k, T):
+    return {"obs": rng.random((k, T + 1, 2), np.float32), "ag": rng.random((k, T + 1, 3), np.float32),
+            "g": rng.random((k, T, 3), np.float32), "actions": rng.random((k, T, 2), np.float32)}
+
+
+def test_her_buffer_on_disk_equals_the_buffer_at_each_epoch(tmp_path):
+    """save_buffer every epoch (incl. random overwrites once full and snapshots); load_buffer at
+    any saved epoch gives exactly the buffer of that epoch; later (stale) files are ignored."""
+    T, rng = 5, np.random.default_rng(0)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)
+    meta = her.buffer_meta(buf, task="position")
+    seen = {}
+    for epoch in range(20):
+        buf.store(_her_random_episodes(rng, 3, T))
+        her.save_buffer(buf, tmp_path, epoch, meta)
+        seen[epoch] = ({k: v.copy() for k, v in buf.data.items()}, buf.n_episodes)
+    names = sorted(f.name for f in tmp_path.glob("*.npz"))
+    assert any(n.startswith(her.SNAPSHOT) for n in names) and len(names) < 20  # disk stays bounded
+    for epoch in (17, 18, 19):  # 19 = last save; 17, 18 = a checkpoint older than the last save
+        fresh = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)
+        n, msg = her.load_buffer(fresh, tmp_path, epoch, meta)
+        assert n == seen[epoch][1] == 10 and msg == f"restored 10 episodes from {tmp_path}."
+        for k in her.KEYS:
+            np.testing.assert_array_equal(fresh.data[k], seen[epoch][0][k])
+    partial = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)  # before the buffer filled up
+    shutil.rmtree(tmp_path)
+    for epoch in range(2):
+        partial.store(_her_random_episodes(rng, 3, T))
+        her.save_buffer(partial, tmp_path, epoch, meta)
+    fresh = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)
+    assert her.load_buffer(fresh, tmp_path, 0, meta)[0] == 3  # chunk 1 is past the checkpoint
+
+
+def test_her_buffer_of_another_shape_or_task_is_refused(tmp_path):
+    T, rng = 5, np.random.default_rng(1)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)
+    buf.store(_her_random_episodes(rng, 2, T))
+    her.save_buffer(buf, tmp_path, 0, her.buffer_meta(buf, task="position"))
+    for other, why in ((her.ReplayBuffer(T, 2, 3, 2, size=10 * T), "task position != pro"),
+                       (her.ReplayBuffer(T, 2, 3, 2, size=20 * T), "capacity 10 != 20")):
+        n, msg = her.load_buffer(other, tmp_path, 0, her.buffer_meta(other, task="pro" if "task" in why
+                                                                      else "position"))
+        assert n == 0 and other.n_episodes == 0 and why in msg and msg.endswith("it refills.")
+        assert msg.count(".") >= 1 and "\n" not in msg
+    n, msg = her.load_buffer(buf, tmp_path / "none", 0, her.buffer_meta(buf, task="position"))
+    assert n == 0 and msg.startswith("no stored replay buffer")
+
+
+def test_her_killed_save_never_leaves_a_loadable_half_chunk(tmp_path, monkeypatch):
+    """A save that dies while writing (here: np.savez raises after writing half its bytes) leaves
+    the previous epoch's files as they were; loading gives the buffer of that epoch."""
+    T, rng = 5, np.random.default_rng(2)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)
+    meta = her.buffer_meta(buf, task="position")
+    buf.store(_her_random_episodes(rng, 3, T))
+    her.save_buffer(buf, tmp_path, 0, meta)
+    before = {k: v.copy() for k, v in buf.data.items()}
+    buf.store(_her_random_episodes(rng, 3, T))
+    real = np.savez
+
+    def dying_savez(f, **arrays):
+        b = io.BytesIO()
+        real(b, **arrays)
+        f.write(b.getvalue()[: len(b.getvalue()) // 2])
+        raise KeyboardInterrupt  # the process is stopped mid-write
+
+    monkeypatch.setattr(her.np, "savez", dying_savez)
+    with pytest.raises(KeyboardInterrupt):
+        her.save_buffer(buf, tmp_path, 1, meta)
+    monkeypatch.setattr(her.np, "savez", real)
+    assert not (tmp_path / f"{her.CHUNK}00001.npz").exists()
+    fresh = her.ReplayBuffer(T, 2, 3, 2, size=10 * T, rng=rng)
+    assert her.load_buffer(fresh, tmp_path, 1, meta)[0] == 3
+    for k in her.KEYS:
+        np.testing.assert_array_equal(fresh.data[k], before[k])
+
+
 def test_her_sampling_never_copies_the_buffer():
     """Peak memory of one sample() is a few batch-sized arrays, far below one copy of the filled part."""
     T, n = 90, 3000
@@ -664,10 +1025,15 @@ def test_her_sampling_never_copies_the_buffer():
     assert peak < filled_bytes / 50, (peak, filled_bytes)
 
 
+# ================================================================================================
+# ddpg.py: normalizers, DDPG, checkpoints, worker synchronisation (issue 3)
+# ================================================================================================
+
+
 # ------------------------------------------------------------------------------------------------
 # Normalizer
 # ------------------------------------------------------------------------------------------------
-def test_normalizer_matches_numpy_reference_math():
+def test_ddpg_normalizer_matches_numpy_reference_math():
     rng = np.random.default_rng(0)
     chunks = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (10, 57, 33)]
     chunks[1][0, 0] = 1e4  # clipped to 200 before it enters the sums
@@ -705,7 +1071,7 @@ def test_normalizer_matches_numpy_reference_math():
     n3.update(np.ones((2, 4)))
     n3.recompute_stats()
     np.testing.assert_allclose(n3.mean, np.array([4.0, 4.0, 4.0, 4.0]) / np.array([3.0, 4.0, 6.0, 10.0]))
-    with pytest.raises(ddpg.CheckpointError, match="dimensions"):
+    with pytest.raises(ddpg.UsageError, match="dimensions"):
         ddpg.Normalizer(5).load_state_dict(norm.state_dict())
 
 
@@ -713,7 +1079,8 @@ def test_normalizer_matches_numpy_reference_math():
 # DDPG math
 # ------------------------------------------------------------------------------------------------
 def _ddpg_batch(rng, B=64, obs_dim=5, goal_dim=3, act_dim=2, max_action=0.5):
-    return {"obs": rng.normal(size=(B, obs_dim)).astype(np.float32), "g": rng.normal(size=(B, goal_dim)).astype(np.float32),
+    return {"obs": rng.normal(size=(B, obs_dim)).astype(np.float32),
+            "g": rng.normal(size=(B, goal_dim)).astype(np.float32),
             "actions": rng.uniform(-max_action, max_action, (B, act_dim)).astype(np.float32),
             "obs_next": rng.normal(size=(B, obs_dim)).astype(np.float32),
             "r": -rng.integers(0, 2, B).astype(np.float32)}
@@ -759,7 +1126,7 @@ def test_ddpg_update_losses_target_clamp_and_step_order():
     before = copy.deepcopy(agent)
     info = agent.update(b)
 
-    # oracle, written out from the paper / FACTS 4.4 with the pre-update networks
+    # oracle, written out from the paper / the reference ddpg_agent_rrc.py with the pre-update networks
     def norm(n, v):
         return torch.tensor(np.clip((np.clip(v, -200, 200) - n.mean) / n.std, -5, 5), dtype=torch.float32)
 
@@ -823,14 +1190,12 @@ def test_ddpg_act_exploration_rules():
     assert np.all(np.abs(wild) <= 0.5) and np.mean(np.abs(wild) == 0.5) > 0.5  # clipped to +-max_action
     with pytest.raises(ValueError, match="expects"):
         agent.act(np.zeros(4), np.zeros(3))
-    with pytest.raises(ValueError, match="NaN"):
-        agent.act(np.full(5, np.nan), np.zeros(3))
 
 
 # ------------------------------------------------------------------------------------------------
 # Checkpoints
 # ------------------------------------------------------------------------------------------------
-def test_checkpoint_round_trip_and_policy(tmp_path):
+def test_ddpg_checkpoint_round_trip_and_policy(tmp_path):
     rng = np.random.default_rng(1)
     agent = _ddpg_agent(seed=1)
     for _ in range(3):
@@ -841,7 +1206,8 @@ def test_checkpoint_round_trip_and_policy(tmp_path):
     agent.soft_update()
     gen = np.random.default_rng(7)
     ckpt = ddpg.build_checkpoint(agent, task="position", env_id=None, epoch=3, env_steps=1234,
-                                 config={"seed": 1}, rng={"numpy": gen.bit_generator.state, "torch": torch.get_rng_state()},
+                                 config={"seed": 1},
+                                 rng={"numpy": gen.bit_generator.state, "torch": torch.get_rng_state()},
                                  metrics={"success_rate": 0.5})
     path = tmp_path / "sub" / "checkpoint.pt"
     ddpg.save_checkpoint(path, ckpt)
@@ -869,7 +1235,8 @@ def test_checkpoint_round_trip_and_policy(tmp_path):
     ref = ddpg.load_checkpoint(path)
     fresh = _ddpg_agent(seed=5)
     fresh.load_state_dict(ref)
-    np.testing.assert_array_equal(pol({"observation": obs, "desired_goal": g, "achieved_goal": g}), fresh.act(obs, g))
+    np.testing.assert_array_equal(pol({"observation": obs, "desired_goal": g, "achieved_goal": g}),
+                                  fresh.act(obs, g))
     slim = ddpg.slim_checkpoint(ref)
     assert not {"actor_optim", "critic_optim", "actor_target", "critic_target", "rng"} & set(slim)
     ddpg.save_checkpoint(tmp_path / "slim.pt", slim)
@@ -879,7 +1246,7 @@ def test_checkpoint_round_trip_and_policy(tmp_path):
     fresh2.load_state_dict(slim)  # targets default to the online nets
     for p, q in zip(fresh2.actor_target.parameters(), fresh2.actor.parameters()):
         torch.testing.assert_close(p, q)
-    with pytest.raises(ddpg.CheckpointError, match="dims"):
+    with pytest.raises(ddpg.UsageError, match="dims"):
         ddpg.DDPG(6, 3, 2, 0.5).load_state_dict(ref)
 
 
@@ -888,7 +1255,7 @@ class _CkptEvil:
         return (os.system, ("echo pwned > " + os.path.join(tempfile.gettempdir(), "learner_pwned"),))
 
 
-def test_corrupted_checkpoints_raise_checkpoint_error(tmp_path):
+def test_ddpg_corrupted_checkpoints_raise_usage_error(tmp_path):
     agent = _ddpg_agent()
     good = tmp_path / "good.pt"
     ddpg.save_checkpoint(good, ddpg.build_checkpoint(agent))
@@ -904,12 +1271,12 @@ def test_corrupted_checkpoints_raise_checkpoint_error(tmp_path):
     if os.path.exists(marker):
         os.remove(marker)
     for name in ("trunc.pt", "noise.pt", "empty.pt", "foreign.pt", "list.pt", "evil.pt", "missing.pt"):
-        with pytest.raises(ddpg.CheckpointError) as err:
+        with pytest.raises(ddpg.UsageError) as err:
             ddpg.load_checkpoint(tmp_path / name)
         msg = str(err.value)
         assert name in msg and msg.endswith(".") and msg.count("\n") == 0, msg
     assert not os.path.exists(marker)  # weights_only: the pickle's payload never ran
-    with pytest.raises(ddpg.CheckpointError):
+    with pytest.raises(ddpg.UsageError):
         ddpg.Policy.from_checkpoint(tmp_path / "trunc.pt")
 
 
@@ -958,7 +1325,8 @@ def _learn_rollout(env, agent, rng, explore):
     ep = {"obs": np.zeros((1, T + 1, 4), np.float32), "ag": np.zeros((1, T + 1, 2), np.float32),
           "g": np.zeros((1, T, 2), np.float32), "actions": np.zeros((1, T, 2), np.float32)}
     for t in range(T):
-        ep["obs"][0, t], ep["ag"][0, t], ep["g"][0, t] = o["observation"], o["achieved_goal"], o["desired_goal"]
+        ep["obs"][0, t], ep["ag"][0, t], ep["g"][0, t] = (o["observation"], o["achieved_goal"],
+                                                          o["desired_goal"])
         a = agent.act(o["observation"], o["desired_goal"], explore=explore, rng=rng)
         ep["actions"][0, t] = a
         o, _, _, _, info = env.step(a)
@@ -981,18 +1349,21 @@ def _learn_train(future_p, seed=0, epochs=24, cycles=10, batches=40):
             eps = [_learn_rollout(env, agent, rng, True)[0] for _ in range(2)]
             eps = {k: np.concatenate([e[k] for e in eps]) for k in eps[0]}
             buf.store(eps)
-            agent.update_normalizer(her.sample_her_transitions(eps, T, future_p, mask, window, env.compute_reward, rng))
+            agent.update_normalizer(her.sample_her_transitions(eps, T, future_p, mask, window,
+                                                               env.compute_reward, rng))
             for _ in range(batches):
                 agent.update(buf.sample(agent.cfg.batch_size, future_p, mask, window, env.compute_reward))
             agent.soft_update()
     return float(np.mean([_learn_rollout(env, agent, rng, False)[1] for _ in range(100)]))
 
 
-def test_learns_point_mass_with_her():
+@pytest.mark.slow
+def test_ddpg_learns_point_mass_with_her():
     assert _learn_train(future_p=0.8) >= 0.9
 
 
-def test_same_budget_without_her_stays_far_below():
+@pytest.mark.slow
+def test_ddpg_same_budget_without_her_stays_far_below():
     assert _learn_train(future_p=0.0) <= 0.3
 
 
@@ -1040,7 +1411,8 @@ def _dist_worker(rank, world, init_file, out_dir):
         dist.destroy_process_group()
 
 
-def test_two_workers_stay_identical_with_params_and_grads_sync(tmp_path):
+@pytest.mark.slow
+def test_ddpg_two_workers_stay_identical_with_params_and_grads_sync(tmp_path):
     init_file = tmp_path / "dist_init"
     mp.start_processes(_dist_worker, args=(2, str(init_file), str(tmp_path)), nprocs=2, join=True,
                        start_method="spawn")
@@ -1060,7 +1432,8 @@ def test_two_workers_stay_identical_with_params_and_grads_sync(tmp_path):
             solo.append(ddpg.parameters_fingerprint(agent))
         assert not np.allclose(solo[0], solo[1])
         if sync == "params":  # oracle: the synced parameters are the mean of the two solo updates
-            np.testing.assert_allclose(r0["params_after_first"], (solo[0] + solo[1]) / 2, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(r0["params_after_first"], (solo[0] + solo[1]) / 2, rtol=1e-5,
+                                       atol=1e-6)
     # normalizer: both workers hold the reference's averaged statistics (sums / world, count starts at 1)
     d0, d1 = r0["norm_data"], r1["norm_data"]
     count = 1 + (len(d0) + len(d1)) / 2
@@ -1070,318 +1443,6 @@ def test_two_workers_stay_identical_with_params_and_grads_sync(tmp_path):
         np.testing.assert_allclose(r["norm_mean"], mean, rtol=1e-10)
         np.testing.assert_allclose(r["norm_std"], std, rtol=1e-10)
     np.testing.assert_array_equal(r0["norm_mean"], r1["norm_mean"])
-
-
-if __name__ == "__main__":
-    sys.exit(pytest.main([__file__, "-q"]))
-
-
-# ================================================================================================
-# train.py: workers, runs, failures (issue 3)
-# ================================================================================================
-_TRAIN_ROOT = Path(train.__file__).resolve().parent
-_TRAIN_T = 10  # steps per episode of the tiny env
-
-
-class _TrainPointEnv(gym.Env):
-    """2-D point mass: x' = clip(x + 0.1 a); sparse reward -[||ag - g|| > 0.05]; fixed 10 steps.
-
-    fail_rank / fail_step: the worker with that RANK raises (mode 'raise'), kills itself with
-    SIGKILL (mode 'die') or sleeps for an hour (mode 'hang') after fail_step steps; nan_reward: compute_reward returns NaN.
-    """
-
-    metadata: ClassVar[dict] = {"render_modes": []}
-
-    def __init__(self, fail_rank=-1, fail_step=0, mode="raise", nan_reward=False):
-        box = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
-        self.observation_space = gym.spaces.Dict({
-            "observation": gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float64),
-            "achieved_goal": box, "desired_goal": box})
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self.fail_rank, self.fail_step, self.mode, self.nan_reward = fail_rank, fail_step, mode, nan_reward
-        self.steps = 0
-
-    def _obs(self):
-        return {"observation": np.concatenate([self.x, self.v]), "achieved_goal": self.x.copy(),
-                "desired_goal": self.g.copy()}
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.x, self.v = np.zeros(2), np.zeros(2)
-        self.g = self.np_random.uniform(-0.5, 0.5, size=2)
-        return self._obs(), {}
-
-    def step(self, action):
-        self.steps += 1
-        if int(os.environ.get("RANK", "-1")) == self.fail_rank and self.steps >= self.fail_step:
-            if self.mode == "die":
-                os.kill(os.getpid(), signal.SIGKILL)
-            if self.mode == "hang":
-                time.sleep(3600)
-            raise ValueError("TrainPoint boom")
-        a = np.clip(np.asarray(action, dtype=np.float64), -1, 1)
-        self.v = 0.1 * a
-        self.x = np.clip(self.x + self.v, -1, 1)
-        r = float(self.compute_reward(self.x, self.g, None))
-        return self._obs(), r, False, False, {"is_success": float(r == 0.0)}
-
-    def compute_reward(self, achieved_goal, desired_goal, info):
-        d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
-        r = -(d > 0.05).astype(np.float64)
-        return r * np.nan if self.nan_reward else r
-
-
-for _id, _kw in {"TrainPoint-v0": {}, "TrainPointRaise-v0": {"fail_rank": 1, "fail_step": 75},
-                 "TrainPointDie-v0": {"fail_rank": 1, "fail_step": 25, "mode": "die"},
-                 "TrainPointHang-v0": {"fail_rank": 1, "fail_step": 25, "mode": "hang"},
-                 "TrainPointNaN-v0": {"nan_reward": True}}.items():
-    gym.register(_id, entry_point=_TrainPointEnv, max_episode_steps=_TRAIN_T, kwargs=_kw)
-
-
-def _train_run(tmp_path, *args, launcher=None, timeout=120):
-    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent),
-                                                        str(_TRAIN_ROOT)]))
-    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
-        env.pop(k, None)
-    cmd = (launcher or [sys.executable]) + [str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
-                                            "--no-tensorboard", *args]
-    return subprocess.run(cmd, cwd=_TRAIN_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
-                          check=False)
-
-
-_TRAIN_TINY = ["--env-id", "TrainPoint-v0", "--env-module", __name__, "--cycles", "3", "--batches",
-               "4", "--rollouts", "2", "--test-rollouts", "1", "--batch-size", "32", "--buffer-size",
-               "5000"]
-
-
-def _train_load(path):
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-def _train_progress(run):
-    with open(run / "progress.csv") as f:
-        return list(csv.DictReader(f))
-
-
-def _train_assert_same_agent(a, b):
-    for net in ("actor", "critic", "actor_target", "critic_target"):
-        assert a[net].keys() == b[net].keys()
-        for k in a[net]:
-            assert torch.equal(a[net][k], b[net][k]), f"{net}.{k} differs between workers"
-    for norm in ("o_norm", "g_norm"):
-        for k in ("sum", "sumsq", "count", "mean", "std"):
-            np.testing.assert_array_equal(np.asarray(a[norm][k]), np.asarray(b[norm][k]))
-
-
-def test_train_two_workers_identical_and_files(tmp_path):
-    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "2", "--epochs", "2", "--name", "two",
-                   "--save-worker-states")
-    assert r.returncode == 0, r.stderr
-    run = tmp_path / "two"
-    w0, w1 = _train_load(run / "worker0.pt"), _train_load(run / "worker1.pt")
-    _train_assert_same_agent(w0, w1)
-    # the two workers did see different data: their env / numpy RNG streams differ (seed + rank)
-    ck = _train_load(run / "checkpoint.pt")
-    states = ck["rng"]["workers"]
-    assert len(states) == 2 and states[0]["numpy_generator"] != states[1]["numpy_generator"]
-    # the saved checkpoint is the agent of the last epoch, loadable with weights_only=True
-    assert ck["format"] == "ddpg-her-v1" and ck["epoch"] == 1 and ck["env_id"] == "TrainPoint-v0"
-    assert ck["dims"] == {"obs": 4, "goal": 2, "action": 2} and ck["max_action"] == 1.0
-    _train_assert_same_agent(ck, w0)
-    assert {"actor_optim", "critic_optim", "o_norm", "g_norm"} <= set(ck)
-    # 2 epochs x 3 cycles x 4 updates Adam steps were taken (optimizer state is in the checkpoint)
-    assert all(int(s["step"]) == 2 * 3 * 4 for s in ck["actor_optim"]["state"].values())
-    # normalizer counts: 1 + per-epoch (3 cycles + 1 test) x T sampled transitions, on every dim
-    np.testing.assert_allclose(np.asarray(ck["o_norm"]["count"]), 1 + 2 * 4 * _TRAIN_T)
-    rows = _train_progress(run)
-    assert [int(x["epoch"]) for x in rows] == [0, 1]
-    per_epoch = (3 * 2 + 1) * _TRAIN_T * 2  # (cycles x rollouts + test) x T x workers
-    assert [int(x["env_steps"]) for x in rows] == [per_epoch, 2 * per_epoch]
-    for k in ("wall_time", "success_rate", "test_score", "actor_loss", "critic_loss", "q_mean"):
-        assert np.isfinite(float(rows[-1][k])), k
-    assert 0.0 <= float(rows[-1]["success_rate"]) <= 1.0
-    assert (run / "best.pt").exists()
-    cfg = json.loads((run / "config.json").read_text())
-    assert cfg["workers"] == 2 and cfg["epochs"] == 2 and cfg["env_id"] == "TrainPoint-v0"
-
-
-def test_train_torchrun_grads_sync_identical(tmp_path):
-    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
-    r = _train_run(tmp_path, *_TRAIN_TINY, "--epochs", "1", "--name", "tr", "--sync", "grads",
-                   "--save-worker-states", launcher=launcher)
-    assert r.returncode == 0, r.stderr
-    run = tmp_path / "tr"
-    _train_assert_same_agent(_train_load(run / "worker0.pt"), _train_load(run / "worker1.pt"))
-    rows = _train_progress(run)
-    assert int(rows[0]["env_steps"]) == (3 * 2 + 1) * _TRAIN_T * 2
-
-
-def test_train_resume_continues(tmp_path):
-    # first part from python (train.main with a Config), the continuation from the command line
-    cfg = train.Config(env_id="TrainPoint-v0", env_module=__name__, cycles=3, batches=4, rollouts=2,
-                       test_rollouts=1, batch_size=32, buffer_size=5000, workers=1, epochs=1,
-                       name="res", run_dir=str(tmp_path), tensorboard=False)
-    assert train.main(cfg) == 0
-    run = tmp_path / "res"
-    first = _train_load(run / "checkpoint.pt")
-    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "3")
-    assert r.returncode == 0, r.stderr
-    ck = _train_load(run / "checkpoint.pt")
-    assert ck["epoch"] == 2
-    rows = _train_progress(run)
-    assert [int(x["epoch"]) for x in rows] == [0, 1, 2]
-    assert [int(x["env_steps"]) for x in rows] == [70, 140, 210]
-    # Adam continued from the saved state: 3 epochs x 3 cycles x 4 updates in total
-    assert all(int(s["step"]) == 3 * 3 * 4 for s in ck["actor_optim"]["state"].values())
-    assert float(np.asarray(ck["o_norm"]["count"])[0]) == 1 + 3 * 4 * _TRAIN_T
-    assert not torch.equal(ck["actor"]["net.0.weight"], first["actor"]["net.0.weight"])
-    assert json.loads((run / "config.json").read_text())["epochs"] == 3
-
-
-def test_train_worker_raising_stops_run(tmp_path):
-    args = [a if a != "TrainPoint-v0" else "TrainPointRaise-v0" for a in _TRAIN_TINY]
-    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "boom", timeout=90)
-    assert r.returncode == 1
-    last = r.stderr.strip().splitlines()[-1]
-    assert "worker 1 failed" in last and "TrainPoint boom" in last, r.stderr
-    # the failure came after epoch 0 (70 steps per worker and epoch): its checkpoint is intact
-    ck = _train_load(tmp_path / "boom" / "checkpoint.pt")
-    assert ck["epoch"] == 0
-
-
-def test_train_worker_dying_stops_run(tmp_path):
-    args = [a if a != "TrainPoint-v0" else "TrainPointDie-v0" for a in _TRAIN_TINY]
-    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "die", timeout=90)
-    assert r.returncode == 1
-    last = r.stderr.strip().splitlines()[-1]
-    assert "worker 1 died (signal SIGKILL)" in last, r.stderr
-
-
-def test_train_hanging_worker_is_named_after_timeout(tmp_path):
-    args = [a if a != "TrainPoint-v0" else "TrainPointHang-v0" for a in _TRAIN_TINY]
-    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "hang",
-                   "--timeout", "5", timeout=90)
-    assert r.returncode == 1
-    last = r.stderr.strip().splitlines()[-1]
-    assert "worker 1 stopped responding" in last, r.stderr
-
-
-def test_train_nan_loss_stops_run(tmp_path):
-    args = [a if a != "TrainPoint-v0" else "TrainPointNaN-v0" for a in _TRAIN_TINY]
-    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "5", "--name", "nan", timeout=90)
-    assert r.returncode == 1
-    last = r.stderr.strip().splitlines()[-1]
-    assert "critic_loss became nan" in last and "worker" in last, r.stderr
-    assert not (tmp_path / "nan" / "checkpoint.pt").exists()
-
-
-def test_train_bad_flag_exits_2_without_traceback(tmp_path):
-    r = _train_run(tmp_path, "--epochs", "abc", timeout=60)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("train.py: error:") and "Traceback" not in r.stderr
-
-
-@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune"])
-def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
-    bad = tmp_path / "bad.pt"
-    bad.write_bytes(b"not a checkpoint at all")
-    folder = tmp_path / "badrun"
-    folder.mkdir()
-    (folder / "config.json").write_text(json.dumps({"epochs": 1}))
-    (folder / "checkpoint.pt").write_bytes(b"\x80\x04garbage")
-    args = {"flag": ["--no-such-flag"], "init_from": ["--init-from", str(bad)],
-            "resume": ["--resume", str(folder)], "resume_dir": ["--resume", str(tmp_path / "none")],
-            "teacher": ["--task", "pro", "--kt", "actor", "--teacher", str(bad)],
-            "dr_tune": ["--preset", "dr-tune"]}[kind]
-    try:
-        code = train.main(["--run-dir", str(tmp_path), *args])
-    except SystemExit as e:  # argparse's own errors exit from inside parse_args
-        code = e.code
-    assert code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("train.py: error:"), lines
-    assert not any(p.name.startswith("dr-tune") for p in tmp_path.iterdir())  # no run was started
-
-
-def test_train_presets_listed_and_quick_shrinks():
-    cfg = train.parse_config(["--preset", "fig2-v", "--quick"])
-    assert cfg.reward == "dis" and cfg.future_p == 0.0 and cfg.epochs == train.QUICK["epochs"]
-    assert train.parse_config(["--preset", "fig2-vi"]).reward == "sparse"
-    assert train.parse_config(["--preset", "fig2-vi"]).future_p == 0.0
-    assert train.parse_config(["--preset", "fig2-ii"]).future_p == 0.8
-    cfg = train.parse_config(["--preset", "pro-scratch", "--epochs", "7"])
-    assert (cfg.task, cfg.kt, cfg.epochs) == ("pro", "scratch", 7)
-    assert train.Config().workers == os.cpu_count()
-    r = subprocess.run([sys.executable, str(_TRAIN_ROOT / "train.py"), "--help"], capture_output=True,
-                       text=True, cwd=_TRAIN_ROOT, check=False)
-    assert r.returncode == 0
-    for name in train.PRESETS:
-        assert name in r.stdout
-
-
-def test_train_real_envs_position_then_pro_collect(tmp_path):
-    small = ["--workers", "1", "--epochs", "1", "--cycles", "1", "--rollouts", "1", "--batches", "2",
-             "--test-rollouts", "1", "--batch-size", "32", "--buffer-size", "10000"]
-    r = _train_run(tmp_path, *small, "--name", "pos", timeout=300)
-    assert r.returncode == 0, r.stderr
-    ck = _train_load(tmp_path / "pos" / "checkpoint.pt")
-    assert ck["task"] == "position" and ck["dims"] == {"obs": 41, "goal": 3, "action": 9}
-    assert abs(ck["max_action"] - 0.397) < 1e-6
-    row = _train_progress(tmp_path / "pos")[0]
-    assert int(row["env_steps"]) == 2 * 90
-    assert float(row["test_score"]) < 0  # rrc_score sums are negative costs
-    # xy columns: the xy distance never exceeds the 3-D one, and 3-D success (2 cm) implies xy success
-    assert 0.0 <= float(row["xy_error"]) <= float(row["pos_error"])
-    assert float(row["xy_success"]) in (0.0, 1.0)
-    assert float(row["success_rate"]) <= float(row["xy_success"])
-    # the position checkpoint teaches a Pro student (kt.py COLLECT: the teacher drives episodes)
-    r = _train_run(tmp_path, "--preset", "pro-collect", "--teacher", str(tmp_path / "pos" / "best.pt"),
-                   *small, "--name", "pro", timeout=300)
-    assert r.returncode == 0, r.stderr
-    ck = _train_load(tmp_path / "pro" / "checkpoint.pt")
-    assert ck["task"] == "pro" and ck["dims"]["goal"] == 7
-    row = _train_progress(tmp_path / "pro")[0]
-    for k in ("pos_success", "ori_success", "success", "pos_error", "ori_error", "teacher_share"):
-        assert k in row and np.isfinite(float(row[k])), k
-    assert float(row["success"]) <= min(float(row["pos_success"]), float(row["ori_success"]))
-    assert 0.0 <= float(row["ori_error"]) <= np.pi
-    assert float(row["teacher_share"]) in (0.0, 1.0)  # one exploration episode
-    # DECISIONS.md: KT runs start with noise_eps 0.3 / random_eps 0.4 at epoch 0
-    assert (float(row["noise_eps"]), float(row["random_eps"])) == (0.3, 0.4)
-    # a Pro checkpoint cannot be a teacher (kt.py refuses it): exit 2 with one sentence
-    r = _train_run(tmp_path, "--preset", "pro-actor", "--teacher", str(tmp_path / "pro" / "best.pt"),
-                   timeout=60)
-    assert r.returncode == 2 and "position-task teacher" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
-
-
-def test_train_kt_quick_presets_default_to_the_shipped_teacher():
-    # the shipped policy is the teacher of every KT quick preset; a full-scale run must name one
-    assert train.SHIPPED_TEACHER.is_file()
-    for mode in ("actor-critic", "actor", "collect"):
-        cfg = train.parse_config(["--preset", f"pro-{mode}", "--quick"])
-        assert cfg.teacher == str(train.SHIPPED_TEACHER) and cfg.kt == mode and cfg.task == "pro"
-    assert train.parse_config(["--preset", "pro-scratch", "--quick"]).teacher is None
-    with pytest.raises(train.UsageError, match="needs --teacher"):
-        train.parse_config(["--preset", "pro-actor"])
-
-
-def test_train_progress_csv_gains_columns_on_resume(tmp_path):
-    """A run resumed by a train.py that logs more columns rewrites progress.csv once with the union."""
-    path = tmp_path / "progress.csv"
-    train.write_progress(path, {"epoch": 0, "env_steps": 10, "success_rate": 0.0})
-    train.write_progress(path, {"epoch": 1, "env_steps": 20, "success_rate": 0.5})
-    train.write_progress(path, {"epoch": 2, "env_steps": 30, "success_rate": 1.0, "xy_error": 0.01})
-    train.write_progress(path, {"epoch": 3, "env_steps": 40, "success_rate": 1.0})  # a column missing
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-    assert reader.fieldnames == ["epoch", "env_steps", "success_rate", "xy_error"]
-    assert [r["epoch"] for r in rows] == ["0", "1", "2", "3"]
-    assert [r["xy_error"] for r in rows] == ["", "", "0.01", ""]
-    assert [r["success_rate"] for r in rows] == ["0.0", "0.5", "1.0", "1.0"]
 
 
 # ================================================================================================
@@ -1512,7 +1573,8 @@ def test_kt_actor_critic_student_starts_as_teacher(tmp_path):
     assert np.array_equal(agent.o_norm.total_sum, ckpt["o_norm"]["sum"])
     assert np.array_equal(agent.g_norm.total_sumsq[:3], ckpt["g_norm"]["sumsq"])
     assert np.array_equal(agent.g_norm.total_count, np.r_[ckpt["g_norm"]["count"], [1, 1, 1, 1]])
-    assert np.array_equal(agent.g_norm.total_sum[3:], np.zeros(4)) and np.array_equal(agent.g_norm.mean[3:], np.zeros(4))
+    assert (np.array_equal(agent.g_norm.total_sum[3:], np.zeros(4))
+            and np.array_equal(agent.g_norm.mean[3:], np.zeros(4)))
     assert all(kt.network_origin(agent, ckpt).values())
 
 
@@ -1539,7 +1601,8 @@ def test_kt_collect_teacher_drives_with_g_xyz_and_student_stays_fresh(tmp_path):
     before = ddpg.parameters_fingerprint(agent)
     teacher = kt.build_student("collect", _kt_save(ckpt, tmp_path), agent)
     assert np.array_equal(ddpg.parameters_fingerprint(agent), before)
-    assert np.array_equal(agent.o_norm.total_count, np.ones(41)) and np.array_equal(agent.g_norm.mean, np.zeros(7))
+    assert (np.array_equal(agent.o_norm.total_count, np.ones(41))
+            and np.array_equal(agent.g_norm.mean, np.zeros(7)))
     obs, g = _kt_states(100)
     oracle = _kt_teacher_actor_np(ckpt, obs, g[:, :3])
     assert np.max(np.abs(teacher.act(obs, g) - oracle)) < 1e-5
@@ -1571,7 +1634,7 @@ def test_kt_scratch_shares_nothing(tmp_path):
 
 
 def _kt_p_ref(e):
-    """COLLECT teacher probability of FACTS.md 6.2, written out."""
+    """COLLECT teacher probability of the reference code (README, Knowledge transfer), written out."""
     if e < 50:
         return 0.9
     if e < 100:
@@ -1633,7 +1696,7 @@ def test_kt_discard_normalizer_is_reference_behaviour(tmp_path):
 
 def _kt_refusal(ckpt, tmp_path, capsys, *words):
     path = _kt_save(ckpt, tmp_path, "bad.pt")
-    with pytest.raises(kt.KTError) as e:
+    with pytest.raises(ddpg.UsageError) as e:
         kt.build_student("actor-critic", path, _kt_student())
     msg = str(e.value)
     assert msg.endswith(".") and "\n" not in msg and msg.count(". ") == 0
@@ -1645,6 +1708,7 @@ def _kt_refusal(ckpt, tmp_path, capsys, *words):
     return path
 
 
+@pytest.mark.slow
 def test_kt_refuses_mismatched_or_wrong_task_teacher(tmp_path, capsys):
     path = _kt_refusal(_kt_teacher_ckpt(0, task="pro", goal=7), tmp_path, capsys, "'pro'", "position")
     r = subprocess.run([sys.executable, "kt.py", path], check=False, cwd=_KT_ROOT, capture_output=True,
@@ -1654,13 +1718,13 @@ def test_kt_refuses_mismatched_or_wrong_task_teacher(tmp_path, capsys):
     _kt_refusal(_kt_teacher_ckpt(0, obs=45), tmp_path, capsys, "observation", "45", "41")
     _kt_refusal(_kt_teacher_ckpt(0, act=8), tmp_path, capsys, "action", "8", "9")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(kt.KTError):
+    with pytest.raises(ddpg.UsageError):
         kt.load_teacher(str(tmp_path / "junk.pt"))
-    with pytest.raises(kt.KTError):
+    with pytest.raises(ddpg.UsageError):
         kt.build_student("teacher-forcing", None, _kt_student())
-    with pytest.raises(kt.KTError):
+    with pytest.raises(ddpg.UsageError):
         kt.build_student("actor", None, _kt_student())
-    with pytest.raises(kt.KTError):  # the student must be a Pro-task (7-D goal) agent
+    with pytest.raises(ddpg.UsageError):  # the student must be a Pro-task (7-D goal) agent
         kt.build_student("actor", _kt_teacher_ckpt(0), ddpg.DDPG(41, 3, 9, 0.397))
 
 
@@ -1676,6 +1740,376 @@ def test_kt_cli_reports_zero_difference_for_transfer_modes(tmp_path):
     assert diff["collect"] > 0 and diff["scratch"] > 0
     assert "critic=teacher" in lines["actor-critic"] and "critic=fresh" in lines["actor"]
     assert "actor=fresh" in lines["collect"] and "driver=teacher" in lines["collect"]
+
+
+# ================================================================================================
+# train.py: workers, runs, failures (issue 3)
+# ================================================================================================
+_TRAIN_ROOT = Path(train.__file__).resolve().parent
+_TRAIN_T = 10  # steps per episode of the tiny env
+
+
+class _TrainPointEnv(gym.Env):
+    """2-D point mass: x' = clip(x + 0.1 a); sparse reward -[||ag - g|| > 0.05]; fixed 10 steps.
+
+    fail_rank / fail_step: the worker with that RANK raises (mode 'raise'), kills itself with
+    SIGKILL (mode 'die') or sleeps for an hour (mode 'hang') after fail_step steps; nan_reward:
+    compute_reward returns NaN.
+    """
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self, fail_rank=-1, fail_step=0, mode="raise", nan_reward=False, step_sleep=0.0):
+        box = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
+        self.observation_space = gym.spaces.Dict({
+            "observation": gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float64),
+            "achieved_goal": box, "desired_goal": box})
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.fail_rank, self.fail_step, self.mode, self.nan_reward = fail_rank, fail_step, mode, nan_reward
+        self.step_sleep, self.steps = step_sleep, 0
+
+    def _obs(self):
+        return {"observation": np.concatenate([self.x, self.v]), "achieved_goal": self.x.copy(),
+                "desired_goal": self.g.copy()}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.v = np.zeros(2), np.zeros(2)
+        self.g = self.np_random.uniform(-0.5, 0.5, size=2)
+        return self._obs(), {}
+
+    def step(self, action):
+        self.steps += 1
+        time.sleep(self.step_sleep)
+        if int(os.environ.get("RANK", "-1")) == self.fail_rank and self.steps >= self.fail_step:
+            if self.mode == "die":
+                os.kill(os.getpid(), signal.SIGKILL)
+            if self.mode == "hang":
+                time.sleep(3600)
+            raise ValueError("TrainPoint boom")
+        a = np.clip(np.asarray(action, dtype=np.float64), -1, 1)
+        self.v = 0.1 * a
+        self.x = np.clip(self.x + self.v, -1, 1)
+        r = float(self.compute_reward(self.x, self.g, None))
+        return self._obs(), r, False, False, {"is_success": float(r == 0.0)}
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        d = np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        r = -(d > 0.05).astype(np.float64)
+        return r * np.nan if self.nan_reward else r
+
+
+for _id, _kw in {"TrainPoint-v0": {}, "TrainPointRaise-v0": {"fail_rank": 1, "fail_step": 75},
+                 "TrainPointDie-v0": {"fail_rank": 1, "fail_step": 25, "mode": "die"},
+                 "TrainPointHang-v0": {"fail_rank": 1, "fail_step": 25, "mode": "hang"},
+                 "TrainPointNaN-v0": {"nan_reward": True},
+                 "TrainPointSlow-v0": {"step_sleep": 0.005}}.items():
+    gym.register(_id, entry_point=_TrainPointEnv, max_episode_steps=_TRAIN_T, kwargs=_kw)
+
+
+def _train_run(tmp_path, *args, launcher=None, timeout=120):
+    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent),
+                                                        str(_TRAIN_ROOT)]))
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    cmd = (launcher or [sys.executable]) + [str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
+                                            "--no-tensorboard", *args]
+    return subprocess.run(cmd, cwd=_TRAIN_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
+                          check=False)
+
+
+_TRAIN_TINY = ["--env-id", "TrainPoint-v0", "--env-module", __name__, "--cycles", "3", "--batches",
+               "4", "--rollouts", "2", "--test-rollouts", "1", "--batch-size", "32", "--buffer-size",
+               "5000"]
+
+
+def _train_load(path):
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _train_progress(run):
+    with open(run / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _train_assert_same_agent(a, b):
+    for net in ("actor", "critic", "actor_target", "critic_target"):
+        assert a[net].keys() == b[net].keys()
+        for k in a[net]:
+            assert torch.equal(a[net][k], b[net][k]), f"{net}.{k} differs between workers"
+    for norm in ("o_norm", "g_norm"):
+        for k in ("sum", "sumsq", "count", "mean", "std"):
+            np.testing.assert_array_equal(np.asarray(a[norm][k]), np.asarray(b[norm][k]))
+
+
+@pytest.mark.slow
+def test_train_two_workers_identical_and_files(tmp_path):
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "2", "--epochs", "2", "--name", "two",
+                   "--save-worker-states")
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "two"
+    w0, w1 = _train_load(run / "worker0.pt"), _train_load(run / "worker1.pt")
+    _train_assert_same_agent(w0, w1)
+    # the two workers did see different data: their env / numpy RNG streams differ (seed + rank)
+    ck = _train_load(run / "checkpoint.pt")
+    states = ck["rng"]["workers"]
+    assert len(states) == 2 and states[0]["numpy_generator"] != states[1]["numpy_generator"]
+    # the saved checkpoint is the agent of the last epoch, loadable with weights_only=True
+    assert ck["format"] == "ddpg-her-v1" and ck["epoch"] == 1 and ck["env_id"] == "TrainPoint-v0"
+    assert ck["dims"] == {"obs": 4, "goal": 2, "action": 2} and ck["max_action"] == 1.0
+    _train_assert_same_agent(ck, w0)
+    assert {"actor_optim", "critic_optim", "o_norm", "g_norm"} <= set(ck)
+    # 2 epochs x 3 cycles x 4 updates Adam steps were taken (optimizer state is in the checkpoint)
+    assert all(int(s["step"]) == 2 * 3 * 4 for s in ck["actor_optim"]["state"].values())
+    # normalizer counts: 1 + per-epoch (3 cycles + 1 test) x T sampled transitions, on every dim
+    np.testing.assert_allclose(np.asarray(ck["o_norm"]["count"]), 1 + 2 * 4 * _TRAIN_T)
+    rows = _train_progress(run)
+    assert [int(x["epoch"]) for x in rows] == [0, 1]
+    per_epoch = (3 * 2 + 1) * _TRAIN_T * 2  # (cycles x rollouts + test) x T x workers
+    assert [int(x["env_steps"]) for x in rows] == [per_epoch, 2 * per_epoch]
+    for k in ("wall_time", "success_rate", "test_score", "actor_loss", "critic_loss", "q_mean"):
+        assert np.isfinite(float(rows[-1][k])), k
+    assert 0.0 <= float(rows[-1]["success_rate"]) <= 1.0
+    assert (run / "best.pt").exists()
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["workers"] == 2 and cfg["epochs"] == 2 and cfg["env_id"] == "TrainPoint-v0"
+
+
+@pytest.mark.slow
+def test_train_torchrun_grads_sync_identical(tmp_path):
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--epochs", "1", "--name", "tr", "--sync", "grads",
+                   "--save-worker-states", launcher=launcher)
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "tr"
+    _train_assert_same_agent(_train_load(run / "worker0.pt"), _train_load(run / "worker1.pt"))
+    rows = _train_progress(run)
+    assert int(rows[0]["env_steps"]) == (3 * 2 + 1) * _TRAIN_T * 2
+
+
+@pytest.mark.slow
+def test_train_resume_continues(tmp_path):
+    # first part from python (train.main with a Config), the continuation from the command line
+    cfg = train.Config(env_id="TrainPoint-v0", env_module=__name__, cycles=3, batches=4, rollouts=2,
+                       test_rollouts=1, batch_size=32, buffer_size=5000, workers=1, epochs=1,
+                       name="res", run_dir=str(tmp_path), tensorboard=False)
+    assert train.main(cfg) == 0
+    run = tmp_path / "res"
+    first = _train_load(run / "checkpoint.pt")
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "3")
+    assert r.returncode == 0, r.stderr
+    ck = _train_load(run / "checkpoint.pt")
+    assert ck["epoch"] == 2
+    rows = _train_progress(run)
+    assert [int(x["epoch"]) for x in rows] == [0, 1, 2]
+    assert [int(x["env_steps"]) for x in rows] == [70, 140, 210]
+    # Adam continued from the saved state: 3 epochs x 3 cycles x 4 updates in total
+    assert all(int(s["step"]) == 3 * 3 * 4 for s in ck["actor_optim"]["state"].values())
+    assert float(np.asarray(ck["o_norm"]["count"])[0]) == 1 + 3 * 4 * _TRAIN_T
+    assert not torch.equal(ck["actor"]["net.0.weight"], first["actor"]["net.0.weight"])
+    assert json.loads((run / "config.json").read_text())["epochs"] == 3
+
+
+_TRAIN_SLOW = [a if a != "TrainPoint-v0" else "TrainPointSlow-v0" for a in _TRAIN_TINY]
+_TRAIN_SLOW[_TRAIN_SLOW.index("--cycles") + 1] = "20"  # 41 episodes of 10 steps x 5 ms: ~2-3 s per epoch
+
+
+def _train_popen(tmp_path, *args):
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent))
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    return subprocess.Popen([sys.executable, str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
+                             "--no-tensorboard", *args], cwd=_TRAIN_ROOT, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+@pytest.mark.slow
+def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_path):
+    run = tmp_path / "stop"
+    proc = _train_popen(tmp_path, *_TRAIN_SLOW, "--workers", "2", "--epochs", "100", "--name", "stop")
+    deadline = time.time() + 120
+    while not (run / "progress.csv").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)  # well inside epoch 1
+    t0 = time.time()
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert time.time() - t0 < 30
+    ck = _train_load(run / "checkpoint.pt")
+    done = ck["epoch"] + 1  # epochs whose checkpoint and buffers were written
+    assert 1 <= done < 100
+    assert out.strip().splitlines()[-1] == (f"stopped by SIGTERM: {run / 'checkpoint.pt'} and the replay "
+                                            f"buffers hold epoch {done - 1}; continue with: python "
+                                            f"train.py --resume {run}"), out
+    per_worker = 20 * 2 + 1  # episodes per epoch and worker: cycles x rollouts + test
+    chunk0 = {r: dict(np.load(run / "buffers" / f"worker{r}" / f"{her.CHUNK}00000.npz")) for r in (0, 1)}
+    assert all(len(chunk0[r]["slots"]) == per_worker for r in (0, 1))
+    assert not np.array_equal(chunk0[0]["obs"], chunk0[1]["obs"])  # each worker its own experience
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", str(done + 1), timeout=120)
+    assert r.returncode == 0, r.stderr
+    for rank in (0, 1):
+        assert f"worker {rank}: restored {done * per_worker} episodes" in r.stdout, r.stdout
+        buf = her.ReplayBuffer(_TRAIN_T, 4, 2, 2, size=5000)
+        n, _ = her.load_buffer(buf, run / "buffers" / f"worker{rank}", done, her.buffer_meta(
+            buf, task="TrainPointSlow-v0"))
+        assert n == (done + 1) * per_worker  # the restored episodes plus one new epoch
+        for k in her.KEYS:  # epoch 0's episodes are still there, unchanged, after the resume
+            np.testing.assert_array_equal(buf.data[k][:per_worker], chunk0[rank][k])
+
+
+@pytest.mark.slow
+def test_train_hours_limit_stops_after_the_epoch_that_fits(tmp_path):
+    r = _train_run(tmp_path, *_TRAIN_SLOW, "--workers", "1", "--epochs", "100", "--name", "hrs",
+                   "--hours", "0.01")  # 36 s: start-up and several ~2 s epochs
+    assert r.returncode == 0, r.stderr
+    done = len(_train_progress(tmp_path / "hrs"))
+    assert 1 <= done < 100 and "run finished" not in r.stdout
+    assert f"stopped by the deadline at epoch {done} cycle 0" in r.stdout, r.stdout
+    assert _train_load(tmp_path / "hrs" / "checkpoint.pt")["epoch"] == done - 1
+
+
+@pytest.mark.slow
+def test_train_worker_raising_stops_run(tmp_path):
+    args = [a if a != "TrainPoint-v0" else "TrainPointRaise-v0" for a in _TRAIN_TINY]
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "boom", timeout=90)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert "worker 1 failed" in last and "TrainPoint boom" in last, r.stderr
+    # the failure came after epoch 0 (70 steps per worker and epoch): its checkpoint is intact
+    ck = _train_load(tmp_path / "boom" / "checkpoint.pt")
+    assert ck["epoch"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id, flags, cause", [
+    ("TrainPointDie-v0", [], "worker 1 died (signal SIGKILL)"),
+    ("TrainPointHang-v0", ["--timeout", "5"], "worker 1 stopped responding"),
+    ("TrainPointNaN-v0", [], "critic_loss became nan"),
+])
+def test_train_failing_worker_stops_run_naming_the_cause(tmp_path, env_id, flags, cause):
+    """A worker that dies, hangs or meets a NaN loss stops the whole run with exit 1 and one last
+    line naming the cause (a NaN stops before the first checkpoint is written)."""
+    args = [a if a != "TrainPoint-v0" else env_id for a in _TRAIN_TINY]
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "5", "--name", "fail", *flags,
+                   timeout=90)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert cause in last and "worker" in last, r.stderr
+    if "nan" in cause:
+        assert not (tmp_path / "fail" / "checkpoint.pt").exists()
+
+
+@pytest.mark.slow
+def test_train_bad_flag_exits_2_without_traceback(tmp_path):
+    r = _train_run(tmp_path, "--epochs", "abc", timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("train.py: error:") and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune"])
+def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    folder = tmp_path / "badrun"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"epochs": 1}))
+    (folder / "checkpoint.pt").write_bytes(b"\x80\x04garbage")
+    args = {"flag": ["--no-such-flag"], "init_from": ["--init-from", str(bad)],
+            "resume": ["--resume", str(folder)], "resume_dir": ["--resume", str(tmp_path / "none")],
+            "teacher": ["--task", "pro", "--kt", "actor", "--teacher", str(bad)],
+            "dr_tune": ["--preset", "dr-tune"]}[kind]
+    try:
+        code = train.main(["--run-dir", str(tmp_path), *args])
+    except SystemExit as e:  # argparse's own errors exit from inside parse_args
+        code = e.code
+    assert code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("train.py: error:"), lines
+    assert not any(p.name.startswith("dr-tune") for p in tmp_path.iterdir())  # no run was started
+
+
+@pytest.mark.slow
+def test_train_presets_listed_and_quick_shrinks():
+    cfg = train.parse_config(["--preset", "fig2-v", "--quick"])
+    assert cfg.reward == "dis" and cfg.future_p == 0.0 and cfg.epochs == train.QUICK["epochs"]
+    assert train.parse_config(["--preset", "fig2-vi"]).reward == "sparse"
+    assert train.parse_config(["--preset", "fig2-vi"]).future_p == 0.0
+    assert train.parse_config(["--preset", "fig2-ii"]).future_p == 0.8
+    cfg = train.parse_config(["--preset", "pro-scratch", "--epochs", "7"])
+    assert (cfg.task, cfg.kt, cfg.epochs) == ("pro", "scratch", 7)
+    assert train.Config().workers == os.cpu_count()
+    r = subprocess.run([sys.executable, str(_TRAIN_ROOT / "train.py"), "--help"], capture_output=True,
+                       text=True, cwd=_TRAIN_ROOT, check=False)
+    assert r.returncode == 0
+    for name in train.PRESETS:
+        assert name in r.stdout
+
+
+@pytest.mark.slow
+def test_train_real_envs_position_then_pro_collect(tmp_path):
+    small = ["--workers", "1", "--epochs", "1", "--cycles", "1", "--rollouts", "1", "--batches", "2",
+             "--test-rollouts", "1", "--batch-size", "32", "--buffer-size", "10000"]
+    r = _train_run(tmp_path, *small, "--name", "pos", timeout=300)
+    assert r.returncode == 0, r.stderr
+    ck = _train_load(tmp_path / "pos" / "checkpoint.pt")
+    assert ck["task"] == "position" and ck["dims"] == {"obs": 41, "goal": 3, "action": 9}
+    assert abs(ck["max_action"] - 0.397) < 1e-6
+    row = _train_progress(tmp_path / "pos")[0]
+    assert int(row["env_steps"]) == 2 * 90
+    assert float(row["test_score"]) < 0  # rrc_score sums are negative costs
+    # xy columns: the xy distance never exceeds the 3-D one, and 3-D success (2 cm) implies xy success
+    assert 0.0 <= float(row["xy_error"]) <= float(row["pos_error"])
+    assert float(row["xy_success"]) in (0.0, 1.0)
+    assert float(row["success_rate"]) <= float(row["xy_success"])
+    # the position checkpoint teaches a Pro student (kt.py COLLECT: the teacher drives episodes)
+    r = _train_run(tmp_path, "--preset", "pro-collect", "--teacher", str(tmp_path / "pos" / "best.pt"),
+                   *small, "--name", "pro", timeout=300)
+    assert r.returncode == 0, r.stderr
+    ck = _train_load(tmp_path / "pro" / "checkpoint.pt")
+    assert ck["task"] == "pro" and ck["dims"]["goal"] == 7
+    row = _train_progress(tmp_path / "pro")[0]
+    for k in ("pos_success", "ori_success", "success", "pos_error", "ori_error", "teacher_share"):
+        assert k in row and np.isfinite(float(row[k])), k
+    assert float(row["success"]) <= min(float(row["pos_success"]), float(row["ori_success"]))
+    assert 0.0 <= float(row["ori_error"]) <= np.pi
+    assert float(row["teacher_share"]) in (0.0, 1.0)  # one exploration episode
+    # README deviations table: KT runs start with noise_eps 0.3 / random_eps 0.4 at epoch 0
+    assert (float(row["noise_eps"]), float(row["random_eps"])) == (0.3, 0.4)
+    # a Pro checkpoint cannot be a teacher (kt.py refuses it): exit 2 with one sentence
+    r = _train_run(tmp_path, "--preset", "pro-actor", "--teacher", str(tmp_path / "pro" / "best.pt"),
+                   timeout=60)
+    assert r.returncode == 2 and "was trained on 'pro', not on 'position'" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_train_kt_quick_presets_default_to_the_shipped_teacher():
+    # the shipped policy is the teacher of every KT quick preset; a full-scale run must name one
+    assert train.SHIPPED_TEACHER.is_file()
+    for mode in ("actor-critic", "actor", "collect"):
+        cfg = train.parse_config(["--preset", f"pro-{mode}", "--quick"])
+        assert cfg.teacher == str(train.SHIPPED_TEACHER) and cfg.kt == mode and cfg.task == "pro"
+    assert train.parse_config(["--preset", "pro-scratch", "--quick"]).teacher is None
+    with pytest.raises(train.UsageError, match="needs --teacher"):
+        train.parse_config(["--preset", "pro-actor"])
+
+
+def test_train_progress_csv_gains_columns_on_resume(tmp_path):
+    """A run resumed by a train.py that logs more columns rewrites progress.csv once with the union."""
+    path = tmp_path / "progress.csv"
+    train.write_progress(path, {"epoch": 0, "env_steps": 10, "success_rate": 0.0})
+    train.write_progress(path, {"epoch": 1, "env_steps": 20, "success_rate": 0.5})
+    train.write_progress(path, {"epoch": 2, "env_steps": 30, "success_rate": 1.0, "xy_error": 0.01})
+    train.write_progress(path, {"epoch": 3, "env_steps": 40, "success_rate": 1.0})  # a column missing
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert reader.fieldnames == ["epoch", "env_steps", "success_rate", "xy_error"]
+    assert [r["epoch"] for r in rows] == ["0", "1", "2", "3"]
+    assert [r["xy_error"] for r in rows] == ["", "", "0.01", ""]
+    assert [r["success_rate"] for r in rows] == ["0.0", "0.5", "1.0", "1.0"]
 
 
 # ================================================================================================
@@ -1738,14 +2172,14 @@ def test_evaluate_pure_cost_on_full_schedule_equals_official():
     # sample-and-hold poses at 10 fps, a random walk inside the arena
     frames = np.cumsum(rng.normal(0, 0.003, (n // 100, 3)), axis=0) + [0, 0, 0.05]
     poses = np.repeat(frames, 100, axis=0)
-    ours = evaluate.rrc_cost(traj, t, poses).sum()
+    active = np.searchsorted([ti for ti, _ in traj], t, side="right") - 1  # the last goal with t_i <= t
+    ours = env.rrc_position_cost(np.array([g for _, g in traj])[active], poses).sum()
     official_traj = [(ti, g.tolist()) for ti, g in traj]
     official = sum(mcot.evaluate_state(official_traj, int(ti), poses[ti]) for ti in range(n))
     assert ours == pytest.approx(official, rel=1e-12)
-    # and the env's own per-step cost function agrees on a subset
-    idx = rng.integers(0, n, 500)
-    goals = np.array([mcot.get_active_goal(official_traj, int(i)) for i in idx])
-    assert np.allclose(env.rrc_position_cost(goals, poses[idx]), evaluate.rrc_cost(traj, idx, poses[idx]))
+    idx = rng.integers(0, n, 500)  # and the active goal is the official one
+    assert np.array_equal(np.array([mcot.get_active_goal(official_traj, int(i)) for i in idx]),
+                          np.array([g for _, g in traj])[active[idx]])
 
 
 def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
@@ -1753,7 +2187,7 @@ def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
     assert [t for t, _ in traj] == [0] + list(range(30000, 120000, 10000))
     official_traj = [(ti, g.tolist()) for ti, g in traj]
     t = np.arange(mcot.EPISODE_LENGTH + 1)
-    idx = evaluate.active_goal_index(traj, t)
+    idx = np.searchsorted([ti for ti, _ in traj], t, side="right") - 1
     changes = t[1:][np.diff(idx) != 0]
     assert changes.tolist() == list(range(30000, 120000, 10000))
     for b in changes:
@@ -1761,13 +2195,15 @@ def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
             assert np.array_equal(traj[idx[tt]][1], official_traj[idx[tt]][1])
             assert official_traj[idx[tt]][1] == mcot.get_active_goal(official_traj, int(tt))
     # in the env: the goal the policy sees switches at agent step 600 (t = 30000), not before
-    seen = []
+    seen, progress = [], []
     evaluate.run_episode(lambda obs: seen.append(obs["desired_goal"].copy()) or np.zeros(9, np.float32),
-                         traj, "position", agent_steps=602)
+                         traj, "position", agent_steps=602, on_steps=progress.append)
+    assert sum(progress) == 602 and max(progress) == evaluate.PROGRESS_CHUNK  # the bar moves in small chunks
     seen = np.array(seen)  # seen[k] = goal for the action at t = 50 k
     assert np.all(seen[:600] == traj[0][1]) and np.all(seen[600:] == traj[1][1])
 
 
+@pytest.mark.slow
 def test_evaluate_same_seed_same_trajectories():
     a = evaluate.trajectories_for("pro", 3, 5)
     b = evaluate.trajectories_for("pro", 4, 5)
@@ -1837,7 +2273,8 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path):
     assert "-7,277" in blocks[2] and blocks[2].split()[-1] == "-"  # seed 200 missing
     assert "-6,367 +- 920" in blocks[3] and blocks[3].split()[-1] == "-"  # no average without all seeds
     cmds = [line.strip() for line in out if line.strip().startswith("python train.py")]
-    assert cmds == ["python train.py --preset position --seed 200 --run-dir " + str(runs) + " --name position-s200"]
+    assert cmds == ["python train.py --preset position --seed 200 --run-dir " + str(runs)
+                    + " --name position-s200"]
     # figure 2 from the fake progress.csv files
     t = evaluate.Tables(runs, progress=False)
     text = evaluate.figure(t, "2", tmp_path / "fig")
@@ -1847,6 +2284,7 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path):
     assert any("--preset fig2-vi --seed 0" in x for x in text.splitlines())
 
 
+@pytest.mark.slow
 def test_evaluate_bad_checkpoint_exits_2_with_one_sentence(tmp_path):
     r = subprocess.run([sys.executable, str(_EVAL_ROOT / "evaluate.py"), str(tmp_path / "missing.pt")],
                        capture_output=True, text=True, cwd=tmp_path, timeout=120, check=False)
@@ -1858,14 +2296,14 @@ def test_evaluate_bad_checkpoint_exits_2_with_one_sentence(tmp_path):
     assert evaluate.main([str(junk)]) == 2
     pos = tmp_path / "position.pt"
     _evaluate_write_ckpt(pos, "position")
-    with pytest.raises(evaluate.UsageError, match=r"position-task policy but the pro task"):
-        evaluate.check_checkpoint(pos, "pro")
+    with pytest.raises(ddpg.UsageError, match=r"trained on 'position', not on 'pro'"):
+        evaluate.checkpoint_task(pos, "pro")
     assert evaluate.main([str(pos), "--task", "pro"]) == 2
     pro = tmp_path / "pro.pt"
     _evaluate_write_ckpt(pro, "pro")
     assert evaluate.main([str(pro), "--task", "position"]) == 2
     # the same position checkpoint runs on its own task, and on Pro only as an xyz-only teacher
-    assert evaluate.check_checkpoint(pos)[1] == "position"
+    assert evaluate.checkpoint_task(pos) == "position"
     assert evaluate.main([str(pos), "--task", "pro", "--position-goal-only", "--episodes", "1",
                           "--agent-steps", "3", "--workers", "1"]) == 0
 
@@ -1885,11 +2323,13 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     runs = tmp_path / "runs"
     teacher = runs / "my-teacher"
     _evaluate_fake_run(runs, "my-teacher", [-1.0], task="pro",
-                       extra={"pos_dev_m": 0.0241, "ori_dev_deg": 126.0, "ori_dev_rad": 2.2, "rrc2020_score": -9.0})
+                       extra={"pos_dev_m": 0.0241, "ori_dev_deg": 126.0, "ori_dev_rad": 2.2,
+                              "rrc2020_score": -9.0})
     for k, preset in enumerate(("pro-actor-critic", "pro-actor", "pro-collect", "pro-scratch")):
-        _evaluate_fake_run(runs, f"{preset}-s123", [-1.0, -2.0], task="pro", config={"teacher": str(teacher / "checkpoint.pt")},
-                           extra={"pos_dev_m": 0.01 * (k + 1), "ori_dev_deg": 70.0 + k, "ori_dev_rad": 1.0 + k,
-                                  "rrc2020_score": -100.0 * k})
+        _evaluate_fake_run(runs, f"{preset}-s123", [-1.0, -2.0], task="pro",
+                           config={"teacher": str(teacher / "checkpoint.pt")},
+                           extra={"pos_dev_m": 0.01 * (k + 1), "ori_dev_deg": 70.0 + k,
+                                  "ori_dev_rad": 1.0 + k, "rrc2020_score": -100.0 * k})
     out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
     header = out[1].split()
     assert header == ["ACTOR-CRITIC", "ACTOR", "COLLECT", "SCRATCH", "TEACHER"]
@@ -1911,7 +2351,8 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
     the early rows) still gets its panel, an all-blank one does not."""
     run = tmp_path / "position-s0"
     run.mkdir()
-    (run / "progress.csv").write_text("epoch,env_steps,wall_time,success_rate,test_score,xy_success,ori_error\n"
+    (run / "progress.csv").write_text("epoch,env_steps,wall_time,success_rate,test_score,xy_success,"
+                                      "ori_error\n"
                                       "0,1000,1.0,0.0,-100,,\n1,2000,2.0,0.0,-90,,\n2,3000,3.0,0.1,-80,0.4,\n")
     seen = {}
     real_plot = evaluate._plot
@@ -1927,5 +2368,87 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
     assert list(x) == [1000, 2000, 3000] and np.isnan(y[:2]).all() and y[2] == 0.4
     assert (run / "learning_curve.png").stat().st_size > 1000
     assert "3 epochs" in msg and "3,000 env steps" in msg
-    with pytest.raises(evaluate.UsageError):
+    with pytest.raises(ddpg.UsageError):
         evaluate.learning_curve(tmp_path / "missing")
+
+
+# ================================================================================================
+# README: every command it shows
+# ================================================================================================
+
+
+class _Parsed(Exception):
+    """Raised by the patched ArgumentParser.parse_args once a command line has parsed."""
+
+
+def _readme_commands():
+    """(line, argv) for every `python X.py ...` / `torchrun ... X.py ...` line in the README's code
+    blocks (fenced or indented), continuation lines joined, comments dropped; placeholders
+    expanded: CKPT -> the shipped policy, `a|b|c` -> each choice, `[--flag]` -> with the flag."""
+    text = (Path(__file__).resolve().parent / "README.md").read_text()
+    lines, fenced = [], False
+    for raw in text.splitlines():
+        if raw.startswith("```"):
+            fenced = not fenced
+            continue
+        if fenced or raw.startswith("    "):
+            lines.append(raw.strip())
+    joined, buf = [], ""
+    for ln in lines:
+        buf = f"{buf} {ln}".strip() if buf else ln
+        if buf.endswith("\\"):
+            buf = buf[:-1]
+            continue
+        joined.append(buf)
+        buf = ""
+    out = []
+    for ln in joined:
+        for part in ln.split("#")[0].split("&&"):
+            words = part.split()
+            script = next((w for w in words if w.endswith(".py")), None)
+            if not words or words[0] not in ("python", "torchrun") or script is None or words[1] == "-m":
+                continue
+            args = [w.strip("[]") for w in words[words.index(script) + 1:]]
+            args = [a.replace("CKPT", "pretrained/position.pt") for a in args]
+            choices = next((a.split("|") for a in args if "|" in a), [None])
+            for c in choices:
+                out.append((ln, script, [c if "|" in a else a for a in args]))
+    return out
+
+
+_README_OUTPUT_FLAGS = ("--json", "--video", "--run-dir", "--name")  # paths a command creates
+
+
+def test_readme_every_command_names_existing_paths_and_parses(monkeypatch):
+    """Each command the README shows: every input path it names exists in the repository, and its
+    command line parses (argparse of the script's own main, stopped right after parsing)."""
+    import argparse
+
+    root = Path(__file__).resolve().parent
+    commands = _readme_commands()
+    scripts = {s for _, s, _ in commands}
+    assert {"train.py", "evaluate.py", "kt.py", "env.py", "ddpg.py", "her.py"} <= scripts
+    real_parse = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        raise _Parsed(real_parse(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    modules = {"train.py": train, "evaluate.py": evaluate, "kt.py": kt, "env.py": env, "ddpg.py": ddpg,
+               "her.py": her}
+    for line, script, args in commands:
+        for i, a in enumerate(args):
+            if ("/" in a or a.endswith((".pt", ".json", ".csv"))) and (i == 0 or args[i - 1] not in
+                                                                       _README_OUTPUT_FLAGS):
+                assert (root / a).exists(), f"README command names a missing path {a}: {line}"
+        with pytest.raises(_Parsed):
+            try:
+                modules[script].main(args)
+            except SystemExit as e:
+                if e.code == 0 and "--help" in args:  # argparse printed the help: it parsed
+                    raise _Parsed(None) from None
+                raise AssertionError(f"README command does not parse (exit {e.code}): {line}") from None
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))

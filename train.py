@@ -1,33 +1,48 @@
-"""Train DDPG + HER on the TriFingerPro cube tasks with N workers that average their weights.
+"""Train DDPG + HER on the TriFingerPro cube tasks with N workers that average their updates.
 
-Paper sections "Learning algorithm" and "Train, test, and evaluate"; FACTS.md 4.7-4.10, 6.2, 8.1;
-DECISIONS.md. One worker = one process with its own env, replay buffer and RNG (seed + rank). The
-workers run the same loop and stay identical: after every minibatch update the parameters (or, with
-`--sync grads`, the gradients) are averaged over all workers with torch.distributed (gloo), and the
-normalizer statistics are merged (ddpg.py does both).
+Paper, sections "Learning algorithm" and "Train, test, and evaluate". One worker = one process with
+its own env, replay buffer and RNG (seed + rank). All workers run the same loop (`worker`, below)
+and stay identical: after every minibatch update the parameters (or, with `--sync grads`, the
+gradients before each Adam step) are averaged over all workers with torch.distributed (gloo), and
+the normalizer statistics are merged (ddpg.py does both).
 
-Epoch (FACTS 4.7), per worker:
+Epoch, per worker (the paper's hyperparameters):
 
     for cycle in 1..50:
         2 exploration episodes (a = pi(s, g) + 0.2 a_max N(0, I), 30 % uniform actions)
         store them; normalizer update from HER-sampled transitions of these episodes
         40 x { HER minibatch of 256, rewards (Eq. 3-6) recomputed for the relabelled goals
-               -> critic / actor Adam step -> average weights over workers }
+               -> critic / actor Adam step -> average over workers }
         soft target update  theta' <- 0.95 theta' + 0.05 theta
     10 deterministic test episodes, also stored and fed to the normalizer (the paper's 90/10 split)
     success rate = is_success at the last step of the test episodes, averaged over all workers
     test score   = mean over test episodes of the summed official RRC cost (info['rrc_score'], Eq. 1)
 
-With the paper's settings a worker collects 9,000 exploration and 900 test steps per epoch; 300
-epochs x 8 workers = 21.6 M steps and 15,000 target updates (FACTS 4.10).
+One transition's way through the code:
+
+    env.step(a)                      env.py     obs, achieved goal ag, goal g        (90 per episode)
+      -> rollout                     train.py   episode arrays obs / ag / g / actions
+      -> ReplayBuffer.store          her.py     one slot per episode (random overwrite when full)
+      -> sample_her_transitions      her.py     g -> future ag of the same goal window (p = 0.8)
+      -> env.compute_reward          env.py     r = r_xy + r_z for the relabelled goal (Eq. 3-4)
+      -> DDPG.update                 ddpg.py    critic and actor Adam steps on normalized inputs
+      -> average over workers        ddpg.py    all-reduce of parameters (or gradients)
+
+With the paper's settings a worker collects 9,000 exploration and 900 test steps per epoch; the
+paper's 300 epochs x 8 workers are 21.6 M steps and 15,000 target updates.
+
+Runs survive stops: every epoch writes checkpoint.pt and appends the epoch's episodes to each
+worker's replay buffer on disk (runs/<name>/buffers/, her.save_buffer), so `--resume` continues
+with the same experience. SIGTERM / SIGINT, `--hours H` or `--deadline HH:MM` stop a run cleanly.
 
 Usage (one machine; train.py spawns the workers itself, default one per CPU core):
 
     python train.py --preset position                 # the paper's position task, 300 epochs
     python train.py --preset fig2-iii --quick         # a few minutes on 2 cores
-    python train.py --resume runs/position-s123       # continue a killed run
-    python train.py --preset dr-tune --init-from runs/position-s123/checkpoint.pt
-    python train.py --preset pro-collect --teacher runs/position-s123/best.pt
+    python train.py --resume runs/position-s123       # continue a stopped run (with its buffers)
+    python train.py --preset position --physics fast --hours 2.5   # fast physics, stop in time
+    python train.py --preset dr-tune --init-from pretrained/position.pt
+    python train.py --preset pro-collect --teacher pretrained/position.pt
     python train.py --env-id FetchReach-v4 --env-module gymnasium_robotics
     python train.py --benchmark                       # env steps/s for 1 and 2 workers
 
@@ -41,7 +56,7 @@ Under torchrun (RANK / WORLD_SIZE set) --workers is ignored: the world is torchr
 """
 
 import argparse
-import ast
+import contextlib
 import csv
 import dataclasses
 import datetime
@@ -58,7 +73,7 @@ import tempfile
 import threading
 import time
 import traceback
-import warnings
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,96 +85,95 @@ import torch.multiprocessing as mp
 
 import ddpg
 import her
+from ddpg import UsageError  # the one user-error type: one sentence, exit code 2
+
+
+# ------------------------------------------------------------------------------------- settings
+def arg(default, help):
+    """A Config field with its --help text (the CLI is built from the fields, build_parser)."""
+    return dataclasses.field(default=default, metadata={"help": help})
 
 
 @dataclass
 class Config:
-    """Settings of one training run (defaults = the paper's position task, FACTS.md 4.3)."""
+    """Settings of one training run (defaults = the paper's position task, appendix Table of
+    hyperparameters)."""
 
-    preset: str = "position"
-    """named configuration from PRESETS (applied first; explicit flags override it)"""
-    quick: bool = False
-    """shrink the run (QUICK: 2 epochs of 5 cycles) so it finishes in a few minutes on 2 cores"""
-    name: str | None = None
-    """run name: files go to <run-dir>/<name>/ (default: <preset>[-quick]-s<seed>, made unique)"""
-    run_dir: str = "runs"
-    """folder that holds the runs"""
-    seed: int = 123
-    """base seed; worker `rank` uses seed + rank for python, numpy, torch and its env (FACTS 8.1)"""
-    workers: int = os.cpu_count() or 1
-    """number of worker processes on this machine (default: one per CPU core; ignored by torchrun)"""
-    task: str = "position"
-    """cube task: 'position' (Move Cube on Trajectory) or 'pro' (Move Cube on Trajectory Pro)"""
-    reward: str = "paper"
-    """reward variant of Figure 2: 'paper' (r_xy + r_z, HER on xy), 'xyz_z', 'sparse' or 'dis'"""
-    domain_randomization: bool = False
-    """randomize physics and add observation / action noise (paper, "Domain randomization")"""
-    xy_threshold: float = 0.02
-    """r_xy success radius in m (Eq. 3; the reference code used 0.016)"""
-    ori_threshold: float = 0.384
-    """r_ori threshold in rad (Eq. 5, 22 deg; the reference Pro script used 0.5236 = 30 deg)"""
-    reset_mode: str = "inplace"
-    """env reset: 'inplace' (reset body states, fast) or 'exact' (rebuild the world, as the reference)"""
-    env_id: str | None = None
-    """train on this registered gymnasium goal env instead of the cube task"""
-    env_module: str | None = None
-    """python module to import before gymnasium.make(env_id) (e.g. gymnasium_robotics)"""
-    epochs: int = 300
-    """training epochs (paper: 300 position, 500 pro, 100 for DR tuning)"""
-    cycles: int = 50
-    """cycles per epoch; each ends with one soft target update"""
-    rollouts: int = 2
-    """exploration episodes per worker per cycle"""
-    batches: int = 40
-    """minibatch updates per cycle"""
-    test_rollouts: int = 10
-    """deterministic test episodes per worker per epoch (stored in the buffer too)"""
-    batch_size: int = ddpg.DDPGConfig.batch_size
-    """minibatch size (transitions)"""
-    buffer_size: int = 1_000_000
-    """replay buffer capacity per worker (transitions)"""
-    future_p: float = 0.8
-    """HER relabel probability, 1 - 1/(1 + replay_k) with replay_k = 4; 0 switches HER off"""
-    gamma: float = ddpg.DDPGConfig.gamma
-    """discount factor"""
-    lr_actor: float = ddpg.DDPGConfig.lr_actor
-    """actor Adam learning rate"""
-    lr_critic: float = ddpg.DDPGConfig.lr_critic
-    """critic Adam learning rate"""
-    polyak: float = ddpg.DDPGConfig.polyak
-    """target networks: theta' <- polyak theta' + (1 - polyak) theta, once per cycle"""
-    action_l2: float = ddpg.DDPGConfig.action_l2
-    """weight of the actor's action penalty mean((a / a_max)^2)"""
-    noise_eps: float = ddpg.DDPGConfig.noise_eps
-    """exploration Gaussian noise std as a fraction of max_action"""
-    random_eps: float = ddpg.DDPGConfig.random_eps
-    """probability of a uniformly random exploration action"""
-    clip_obs: float = ddpg.DDPGConfig.clip_obs
-    """observations and goals are clipped to +-clip_obs before normalizing"""
-    clip_range: float = ddpg.DDPGConfig.clip_range
-    """normalized inputs are clipped to +-clip_range"""
-    sync: str = ddpg.DDPGConfig.sync
-    """worker sync after every update: 'params' (average weights, paper) or 'grads' (average grads)"""
-    init_from: str | None = None
-    """start from this checkpoint's weights, optimizers and normalizers (DR tuning); epochs restart at 0"""
-    resume: str | None = None
-    """continue the run in this folder from its checkpoint.pt (its config.json; given flags override)"""
-    kt: str | None = None
-    """knowledge transfer mode for --task pro: actor-critic, actor, collect or scratch (kt.py)"""
-    teacher: str | None = None
-    """position-task teacher checkpoint for --kt actor-critic / actor / collect (--quick: pretrained/position.pt)"""
-    kt_carry_normalizer: bool = True
-    """KT: carry the teacher's full normalizer state (False = reference: its mean/std for one cycle)"""
-    kt_early_noise: bool = True
-    """KT: "increase action noise early": noise 0.3 / random 0.4 decaying to the base over 50 epochs"""
-    timeout: float = 60.0
-    """seconds a collective may wait for a silent worker before the run is stopped"""
-    tensorboard: bool = True
-    """write TensorBoard event files into the run folder"""
-    save_worker_states: bool = False
-    """(testing) every worker also writes worker<rank>.pt at the end, to check that they agree"""
-    benchmark: bool = False
-    """measure env steps/s (1 and 2 workers) and the learner's share of epoch time, print JSON"""
+    preset: str = arg("position", "named configuration from PRESETS (applied first; explicit flags override "
+                                  "it)")
+    quick: bool = arg(False, "shrink the run (QUICK: 2 epochs of 5 cycles) so it finishes in a few minutes on"
+                             " 2 cores")
+    name: str | None = arg(None, "run name: files go to <run-dir>/<name>/ (default: <preset>[-quick]-s<seed>,"
+                                 " made unique)")
+    run_dir: str = arg("runs", "folder that holds the runs")
+    seed: int = arg(123, "base seed; worker `rank` uses seed + rank for python, numpy, torch and its env ")
+    workers: int = arg(os.cpu_count() or 1, "number of worker processes on this machine (default: one per CPU"
+                                            " core; ignored by torchrun)")
+    task: str = arg("position", "cube task: 'position' (Move Cube on Trajectory) or 'pro' (Move Cube on "
+                                "Trajectory Pro)")
+    reward: str = arg("paper", "reward variant of Figure 2: 'paper' (r_xy + r_z, HER on xy), 'xyz_z', "
+                               "'sparse' or 'dis'")
+    domain_randomization: bool = arg(False, "randomize physics and add observation / action noise (paper, "
+                                            "\"Domain randomization\")")
+    xy_threshold: float = arg(0.02, "r_xy success radius in m (Eq. 3; the reference code used 0.016)")
+    ori_threshold: float = arg(0.384, "r_ori threshold in rad (Eq. 5, 22 deg; the reference Pro script used "
+                                      "0.5236 = 30 deg)")
+    reset_mode: str = arg("inplace", "env reset: 'inplace' (reset body states, fast) or 'exact' (rebuild the "
+                                     "world, as the reference)")
+    physics: str = arg("official", "collision geometry: 'official' (trifinger_simulation's) or 'fast' "
+                                   "(coarser hulls, env.py); may change between resumes")
+    robot: str = arg("current", "finger URDF: 'current' (robot_properties_fingers 2.0.2) or 'rrc2021' (the "
+                                "2021 fingertip inertials)")
+    env_id: str | None = arg(None, "train on this registered gymnasium goal env instead of the cube task")
+    env_module: str | None = arg(None, "python module to import before gymnasium.make(env_id) (e.g. "
+                                       "gymnasium_robotics)")
+    epochs: int = arg(300, "training epochs (paper: 300 position, 500 pro, 100 for DR tuning)")
+    cycles: int = arg(50, "cycles per epoch; each ends with one soft target update")
+    rollouts: int = arg(2, "exploration episodes per worker per cycle")
+    batches: int = arg(40, "minibatch updates per cycle")
+    test_rollouts: int = arg(10, "deterministic test episodes per worker per epoch (stored in the buffer "
+                                 "too)")
+    batch_size: int = arg(ddpg.DDPGConfig.batch_size, "minibatch size (transitions)")
+    buffer_size: int = arg(1_000_000, "replay buffer capacity per worker (transitions)")
+    future_p: float = arg(0.8, "HER relabel probability, 1 - 1/(1 + replay_k) with replay_k = 4; 0 switches "
+                               "HER off")
+    gamma: float = arg(ddpg.DDPGConfig.gamma, "discount factor")
+    lr_actor: float = arg(ddpg.DDPGConfig.lr_actor, "actor Adam learning rate")
+    lr_critic: float = arg(ddpg.DDPGConfig.lr_critic, "critic Adam learning rate")
+    polyak: float = arg(ddpg.DDPGConfig.polyak, "target networks: theta' <- polyak theta' + (1 - polyak) "
+                                                "theta, once per cycle")
+    action_l2: float = arg(ddpg.DDPGConfig.action_l2, "weight of the actor's action penalty mean((a / "
+                                                      "a_max)^2)")
+    noise_eps: float = arg(ddpg.DDPGConfig.noise_eps, "exploration Gaussian noise std as a fraction of "
+                                                      "max_action")
+    random_eps: float = arg(ddpg.DDPGConfig.random_eps, "probability of a uniformly random exploration "
+                                                        "action")
+    clip_obs: float = arg(ddpg.DDPGConfig.clip_obs, "observations and goals are clipped to +-clip_obs before "
+                                                    "normalizing")
+    clip_range: float = arg(ddpg.DDPGConfig.clip_range, "normalized inputs are clipped to +-clip_range")
+    sync: str = arg(ddpg.DDPGConfig.sync, "worker sync after every update: 'params' (average weights, paper) "
+                                          "or 'grads' (average grads)")
+    init_from: str | None = arg(None, "start from this checkpoint's weights, optimizers and normalizers (DR "
+                                      "tuning); epochs restart at 0")
+    resume: str | None = arg(None, "continue the run in this folder from its checkpoint.pt (its config.json; "
+                                   "given flags override)")
+    kt: str | None = arg(None, "knowledge transfer mode for --task pro: actor-critic, actor, collect or "
+                               "scratch (kt.py)")
+    teacher: str | None = arg(None, "position-task teacher checkpoint for --kt actor-critic / actor / collect"
+                                    " (--quick: pretrained/position.pt)")
+    kt_carry_normalizer: bool = arg(True, "KT: carry the teacher's full normalizer state (False = reference: "
+                                          "its mean/std for one cycle)")
+    kt_early_noise: bool = arg(True, "KT: \"increase action noise early\": noise 0.3 / random 0.4 decaying to"
+                                     " the base over 50 epochs")
+    hours: float | None = arg(None, "stop cleanly (after an epoch, checkpoint and buffers saved) before H "
+                                    "hours have passed")
+    deadline: str | None = arg(None, "stop cleanly before this local time HH:MM (the next one to come)")
+    timeout: float = arg(60.0, "seconds a collective may wait for a silent worker before the run is stopped")
+    tensorboard: bool = arg(True, "write TensorBoard event files into the run folder")
+    save_worker_states: bool = arg(False, "(testing) every worker also writes worker<rank>.pt at the end, to "
+                                          "check that they agree")
+    benchmark: bool = arg(False, "measure env steps/s (1 and 2 workers) and the learner's share of epoch "
+                                 "time, print JSON")
 
 
 # name -> (description, overrides). The Figure 2 variants follow the paper's caption, (i)-(vi).
@@ -183,11 +197,15 @@ PRESETS = {
     "pro-scratch": ("Pro task from scratch (KT baseline; early-noise schedule), 500 epochs",
                     {"task": "pro", "kt": "scratch", "epochs": 500}),
 }
+
+
 QUICK = {"epochs": 2, "cycles": 5, "batches": 10, "test_rollouts": 2, "buffer_size": 100_000}
 """--quick: applied after the preset, before explicit flags (same for every preset)."""
 
+
 CHOICES = {"task": ("position", "pro"), "reward": ("paper", "xyz_z", "sparse", "dis"),
-           "reset_mode": ("inplace", "exact"),
+           "reset_mode": ("inplace", "exact"), "physics": ("official", "fast"),
+           "robot": ("current", "rrc2021"),
            "sync": ("params", "grads"), "kt": ("actor-critic", "actor", "collect", "scratch"),
            "preset": tuple(PRESETS)}
 
@@ -196,171 +214,208 @@ SHIPPED_TEACHER = Path(__file__).resolve().parent / "pretrained" / "position.pt"
 """The shipped position-task policy: the default --teacher of the KT presets under --quick."""
 
 
-class UsageError(Exception):
-    """A user mistake (bad flag, missing or unreadable checkpoint): one sentence, exit code 2."""
+# ------------------------------------------------------- the loop (paper, "Learning algorithm")
+def worker(rank, world, cfg, run_path, stop_event=None, stop_at=None):
+    """One worker's training run (paper, "Learning algorithm"); every worker runs this same loop."""
+    torch.set_num_threads(1)
+    w = setup_worker(rank, world, cfg, run_path, StopFlag(stop_at, stop_event))
+    env, agent, buffer, rng, T, her_args = w.env, w.agent, w.buffer, w.rng, w.T, w.her_args
+    for epoch in range(w.start_epoch, cfg.epochs):
+        clock, losses, explore = Clock(), [], []
+        noise = w.kt.exploration_noise(epoch, cfg) if cfg.kt else (cfg.noise_eps, cfg.random_eps)
+        for cycle in range(cfg.cycles):
+            if w.stop.requested():
+                return w.finish(stopped_at=(epoch, cycle))
+            tmask, dmask = w.kt.teacher_episodes(epoch, cfg.rollouts, rng) if w.teacher else (None, None)
+            episodes, st = rollout(env, agent, cfg.rollouts, T, True, noise, rng, clock, w.teacher,
+                                   tmask, dmask)
+            explore.append(st)
+            with clock("normalizer"):
+                buffer.store(episodes)
+                update_normalizer(agent, episodes, T, her_args, rng)
+            for _ in range(cfg.batches):
+                with clock("sample"):
+                    batch = buffer.sample(cfg.batch_size, rng=rng, **her_args)
+                with clock("update"):
+                    losses.append(agent.update(batch))
+            agent.soft_update()
+            w.show_cycle(epoch, cycle, clock)
+        test = None
+        if cfg.test_rollouts:  # deterministic episodes, also stored and normalized (paper's 90/10)
+            episodes, test = rollout(env, agent, cfg.test_rollouts, T, False, noise, rng, clock,
+                                     parts=("test", "test"))
+            with clock("normalizer"):
+                buffer.store(episodes)
+                update_normalizer(agent, episodes, T, her_args, rng)
+        w.end_epoch(epoch, clock, losses, explore, test, noise)
+        if w.stop.deadline_near():
+            return w.finish(stopped_at=(epoch + 1, 0))
+    return w.finish()
 
 
-# ------------------------------------------------------------------------------------- settings
-def _field_docs():
-    """Docstring literal under each Config field (shown by --help)."""
-    tree = ast.parse(Path(__file__).read_text())
-    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Config")
-    docs = {}
-    for a, b in zip(cls.body, cls.body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-            docs[a.target.id] = b.value.value
-    return docs
+def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_mask=None, det_mask=None,
+            parts=("env", "act")):
+    """Run `n` episodes of T steps; returns (episodes dict for her.ReplayBuffer, stats dict).
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        """CLI misuse: one line on stderr, exit code 2, no usage dump."""
-        sys.stderr.write(f"train.py: error: {message} (see python train.py --help)\n")
-        sys.exit(2)
-
-
-def build_parser():
-    """argparse parser with one flag per Config field (--field-name); defaults are not filled in."""
-    epilog = "presets (--preset NAME, add --quick for a few-minute version):\n" + "\n".join(
-        f"  {k:17s} {d}" for k, (d, _) in PRESETS.items())
-    p = _Parser(description=__doc__.split("\n\n")[0], epilog=epilog,
-                formatter_class=argparse.RawDescriptionHelpFormatter,
-                argument_default=argparse.SUPPRESS)
-    docs = _field_docs()
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default
-        help_ = f"{docs.get(f.name, '')} (default: {default})"
-        if isinstance(default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_)
-        else:
-            typ = type(default) if default is not None else str
-            choices = CHOICES.get(f.name)
-            if choices:
-                help_ = f"{help_}; one of: {', '.join(choices)}"
-            p.add_argument(flag, type=typ, choices=choices, help=help_,
-                           metavar=f.name.upper() if choices else None)
-    return p
-
-
-def parse_config(argv=None):
-    """Config from the command line: defaults < preset < --quick < explicit flags (< --resume's file).
-
-    Raises UsageError for inconsistent settings; argparse itself exits 2 on malformed flags.
+    episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
+    actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success
+    / xy_success (xy error <= xy_threshold, what r_xy of Eq. 3 rewards), mean pos_error / xy_error /
+    ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards).
+    With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
+    Seconds spent stepping the env and choosing actions go to clock(parts[0]) and clock(parts[1]).
     """
-    given = vars(build_parser().parse_args(argv))
-    if "resume" in given:
-        path = Path(given["resume"])
-        try:
-            saved = json.loads((path / "config.json").read_text())
-        except (OSError, ValueError):
-            raise UsageError(f"cannot read {path / 'config.json'}; --resume needs a run folder "
-                             "written by train.py (e.g. runs/position-s123).") from None
-        known = {f.name for f in dataclasses.fields(Config)}
-        cfg = Config(**{k: v for k, v in saved.items() if k in known})
-        for k in ("init_from", "benchmark"):
-            setattr(cfg, k, Config.__dataclass_fields__[k].default)
-    else:
-        cfg = Config()
-        preset = given.get("preset", cfg.preset)
-        for k, v in PRESETS[preset][1].items():
-            setattr(cfg, k, v)
-        if given.get("quick", False):
-            for k, v in QUICK.items():
-                setattr(cfg, k, v)
-    for k, v in given.items():
-        setattr(cfg, k, v)
-    if cfg.kt and cfg.kt != "scratch" and not cfg.teacher and cfg.quick and SHIPPED_TEACHER.is_file():
-        cfg.teacher = str(SHIPPED_TEACHER)  # the KT quick presets default to the shipped policy
-    check_config(cfg)
-    return cfg
+    space = env.observation_space
+    od, gd = space["observation"].shape[0], space["desired_goal"].shape[0]
+    ep = {"obs": np.zeros((n, T + 1, od), np.float32), "ag": np.zeros((n, T + 1, gd), np.float32),
+          "g": np.zeros((n, T, gd), np.float32),
+          "actions": np.zeros((n, T, env.action_space.shape[0]), np.float32)}
+    stats = {k: np.full(n, np.nan) for k in (*SUCCESS_KEYS, *ERROR_KEYS, "score")}
+    for i in range(n):
+        with clock(parts[0]):
+            o, _ = env.reset()
+        policy = teacher if teacher is not None and teacher_mask[i] else agent
+        greedy = not explore or (policy is teacher and det_mask[i])
+        score, errors = 0.0, {k: [] for k in ERROR_KEYS}
+        for t in range(T):
+            ep["obs"][i, t], ep["ag"][i, t], ep["g"][i, t] = (o["observation"], o["achieved_goal"],
+                                                              o["desired_goal"])
+            with clock(parts[1]):
+                a = policy.act(o["observation"], o["desired_goal"], explore=not greedy,
+                               noise_eps=noise[0], random_eps=noise[1], rng=rng)
+            with clock(parts[0]):
+                o, r, terminated, truncated, info = env.step(a)
+            ep["actions"][i, t] = a
+            score += float(info.get("rrc_score", r))
+            for k in ERROR_KEYS:
+                errors[k].append(info.get(k, np.nan))
+            if terminated or (truncated and t < T - 1):
+                raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
+                                   "needs fixed-length goal envs (no termination).")
+        ep["obs"][i, T], ep["ag"][i, T] = o["observation"], o["achieved_goal"]
+        for k in SUCCESS_KEYS:
+            stats[k][i] = float(info.get(k, np.nan))
+        for k in ERROR_KEYS:
+            stats[k][i] = np.mean(errors[k])
+        stats["score"][i] = score
+    if teacher is not None:
+        stats["teacher"] = np.asarray(teacher_mask, dtype=float)
+    return ep, stats
+
+SUCCESS_KEYS = ("is_success", "pos_success", "ori_success", "xy_success")  # info flags at the last step
+
+ERROR_KEYS = ("pos_error", "xy_error", "ori_error")  # info errors, averaged over an episode's steps
 
 
-def check_config(cfg):
-    """Refuse settings that cannot work, with one sentence naming the fix (UsageError)."""
-    for k in ("workers", "epochs", "cycles", "rollouts", "batches", "batch_size", "buffer_size"):
-        if getattr(cfg, k) < 1:
-            raise UsageError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(cfg, k)}.")
-    if cfg.test_rollouts < 0:
-        raise UsageError(f"--test-rollouts must be >= 0, got {cfg.test_rollouts}.")
-    if not 0.0 <= cfg.future_p <= 1.0:
-        raise UsageError(f"--future-p must be in [0, 1], got {cfg.future_p}.")
-    if cfg.timeout <= 0:
-        raise UsageError(f"--timeout must be positive, got {cfg.timeout}.")
-    if cfg.env_module and not cfg.env_id:
-        raise UsageError("--env-module only makes sense with --env-id ID.")
-    if cfg.env_id:
-        if cfg.kt:
-            raise UsageError("--kt works only on the cube tasks; drop --env-id or --kt.")
-        try:
-            if cfg.env_module:
-                importlib.import_module(cfg.env_module)
-            gym.spec(cfg.env_id)
-        except Exception as e:  # noqa: BLE001 - any import/registry failure is a user error here
-            raise UsageError(f"cannot find env {cfg.env_id!r} ({type(e).__name__}: {e}); register it "
-                             "or pass --env-module with the package that does.") from None
+def update_normalizer(agent, episodes, T, her_args, rng):
+    """Normalizer update from T HER-sampled transitions of the new episodes (reference her_modules/her.py).
+
+    o_norm sees the sampled obs, g_norm the (relabelled) goals; recompute_stats merges the local
+    sums across workers, so all workers hold the same mean and std afterwards.
+    """
+    agent.update_normalizer(her.sample_her_transitions(episodes, T, rng=rng, **her_args))
+
+
+# --------------------------------------------------------------------------- one worker's state
+class Worker:
+    """A worker's state between epochs: env, agent, buffer, RNG, counters, and (rank 0) the logs."""
+
+    def __init__(self, rank, world, cfg, run_path, stop):
+        self.rank, self.world, self.cfg, self.run_path = rank, world, cfg, run_path
+        self.rng = seed_everything(cfg.seed + rank)
+        self.env = make_env(cfg)
+        self.T = episode_length(self.env)
+        self.agent, self.dims = make_agent(cfg, self.env)
+        mask, window = her.env_her_params(self.env, self.T)
+        self.her_args = {"future_p": cfg.future_p, "relabel_mask": mask, "goal_window": window,
+                         "reward_fn": self.env.unwrapped.compute_reward}
+        self.buffer = her.ReplayBuffer(self.T, *self.dims[:3], size=cfg.buffer_size, rng=self.rng)
+        self.buffer_dir = run_path / "buffers" / f"worker{rank}"
+        self.buffer_meta = her.buffer_meta(self.buffer, task=cfg.env_id or cfg.task)
+        self.stop = stop
+        self.ckpt_path = run_path / "checkpoint.pt"
+        self.start_epoch, self.env_steps, self.best = 0, 0, -math.inf
+        self.teacher = self.kt = None
+        self.steps_per_epoch = (cfg.cycles * cfg.rollouts + cfg.test_rollouts) * self.T * world
+        self.parent_pid = int(os.environ.get("TRAIN_PARENT_PID", "0"))  # set by launch(), not torchrun
+        self.log = None
+
+    def say(self, text):
+        """Print one line from rank 0 (above the progress bar)."""
+        if self.rank == 0:
+            (self.log.pbar.write if self.log else print)(text)
+
+    def show_cycle(self, epoch, cycle, clock):
+        """Parent-alive check, and the progress bar (rank 0)."""
+        if self.parent_pid and os.getppid() != self.parent_pid:
+            raise RuntimeError("the launching train.py process is gone; stopping this worker.")
+        if self.log:
+            done = (cycle + 1) * self.cfg.rollouts * self.T * self.world
+            self.log.pbar.update(1)
+            self.log.pbar.set_postfix_str(f"epoch {epoch} env steps {self.env_steps + done:,} "
+                                          f"({done / (time.perf_counter() - clock.start):.0f}/s)")
+
+    def end_epoch(self, epoch, clock, losses, explore, test, noise):
+        """Average the epoch's metrics over workers, save buffer and checkpoint, write progress."""
+        local = epoch_metrics(losses, explore, test, noise, epoch)
+        with clock("buffer"):
+            mb = her.save_buffer(self.buffer, self.buffer_dir, epoch, self.buffer_meta)
+        local.update({f"time_{k}": v for k, v in clock.seconds.items()})
+        local["time_learn"] = sum(clock.seconds[k] for k in ("normalizer", "sample", "update"))
+        local.update({"time_epoch": time.perf_counter() - clock.start, "buffer_mb": mb})
+        metrics = all_mean(local)
+        self.env_steps += self.steps_per_epoch
+        self.stop.last_epoch_s = metrics["time_epoch"]
+        states = [None] * self.world
+        dist.all_gather_object(states, rng_state(self.rng))
+        if self.rank == 0:
+            self.log.epoch(self, epoch, metrics, states)
+
+    def finish(self, stopped_at=None):
+        """End of the run: close the logs; after a stop of its own (not the parent's), say how to go on."""
+        if self.log:
+            self.log.close()
+        why = self.stop.reason or "another worker's stop signal"
+        if self.parent_pid and why in ("parent", self.stop.signal):
+            why = None  # the launching train.py reports a signal it got (spawned workers see it too)
+        if stopped_at is not None and why:
+            self.say(stop_message(why, self.run_path, stopped_at[0] - 1, stopped_at))
+        if self.cfg.save_worker_states:
+            ddpg.save_checkpoint(str(self.run_path / f"worker{self.rank}.pt"), make_checkpoint(
+                self.agent, self.cfg, self.cfg.epochs - 1, self.env_steps, [], {}))
+        dist.barrier()
+        self.env.close()
+        return stopped_at
+
+
+def setup_worker(rank, world, cfg, run_path, stop):
+    """Build the worker; resume (checkpoint, RNG, buffer) or start (init / KT); sync from rank 0."""
+    w = Worker(rank, world, cfg, run_path, stop)
     if cfg.kt:
-        if cfg.task != "pro":
-            raise UsageError(f"--kt {cfg.kt} transfers to the Pro task; add --task pro.")
-        if cfg.kt != "scratch" and not cfg.teacher and not cfg.resume:
-            raise UsageError(f"--kt {cfg.kt} needs --teacher CKPT (a position-task checkpoint).")
-        if cfg.init_from:
-            raise UsageError("--init-from and --kt both set the starting weights; use only one.")
-        if cfg.teacher:
-            import kt  # refuses a teacher of the wrong task or observation / action layout
+        import kt  # knowledge transfer: only needed for --kt runs
 
-            try:
-                kt.load_teacher(_load_ckpt(cfg.teacher, "--teacher"))
-            except kt.KTError as e:
-                raise UsageError(f"--teacher: {e}") from None
-    if cfg.preset == "dr-tune" and not cfg.init_from and not cfg.resume:
-        raise UsageError("preset dr-tune tunes a trained agent; add --init-from CKPT (a non-DR run's "
-                         "checkpoint).")
-    if cfg.init_from and not cfg.resume:
-        ckpt = _load_ckpt(cfg.init_from, "--init-from")
-        want_task = None if cfg.env_id else cfg.task
-        if ckpt.get("task") != want_task or ckpt.get("env_id") != cfg.env_id:
-            raise UsageError(f"--init-from {cfg.init_from} was trained on "
-                             f"{ckpt.get('env_id') or ckpt.get('task')!r}, not on "
-                             f"{cfg.env_id or cfg.task!r}; pass a checkpoint of the same task.")
+        w.kt = kt
+        if not cfg.resume or cfg.kt == "collect":  # a resumed student's weights come from its checkpoint
+            w.teacher = kt.build_student(cfg.kt, cfg.teacher, w.agent, kt.settings_from(cfg))
     if cfg.resume:
-        _load_ckpt(Path(cfg.resume) / "checkpoint.pt", "--resume")
+        ckpt = ddpg.load_checkpoint(str(w.ckpt_path))
+        w.agent.load_state_dict(ckpt)
+        w.start_epoch, w.env_steps = ckpt["epoch"] + 1, ckpt["env_steps"]
+        w.best = ckpt.get("metrics", {}).get("best", -math.inf)
+        states = ckpt.get("rng", {}).get("workers") or []
+        if len(states) == world:
+            set_rng_state(w.rng, states[rank])
+        _, message = her.load_buffer(w.buffer, w.buffer_dir, ckpt["epoch"], w.buffer_meta)
+        print(f"worker {rank}: {message}", flush=True)
+    elif cfg.init_from:
+        w.agent.load_state_dict(ddpg.load_checkpoint(cfg.init_from))
+    ddpg.broadcast_from_rank0(w.agent)  # fresh inits differ across workers (seed + rank)
+    # the first reset seeds the env (seed + rank); a resumed run draws a fresh env seed from its RNG
+    w.env.reset(seed=cfg.seed + rank if w.start_epoch == 0 else int(w.rng.integers(2**31)))
+    if rank == 0:
+        w.log = RunLog(cfg, run_path, w.start_epoch)
+    return w
 
 
-def _load_ckpt(path, what):
-    """ddpg.load_checkpoint with the failure turned into a UsageError naming the flag."""
-    try:
-        with warnings.catch_warnings():  # torch warns about foreign pickles before refusing them
-            warnings.simplefilter("ignore")
-            return ddpg.load_checkpoint(str(path))
-    except ddpg.CheckpointError as e:
-        raise UsageError(f"{what}: {e}") from None
-    except Exception as e:  # noqa: BLE001 - an untrusted file may fail in any way
-        raise UsageError(f"{what}: cannot read checkpoint {path} ({type(e).__name__}); pass a "
-                         "checkpoint.pt written by train.py.") from None
-
-
-def prepare_run(cfg):
-    """Create <run_dir>/<name>/ and write config.json (or reuse the folder on --resume)."""
-    if cfg.resume:
-        path = Path(cfg.resume)
-    else:
-        base = cfg.name or f"{cfg.preset}{'-quick' if cfg.quick else ''}-s{cfg.seed}"
-        path = Path(cfg.run_dir) / base
-        if cfg.name and path.exists():
-            raise UsageError(f"{path} already exists; pick another --name or continue it with "
-                             f"--resume {path}.")
-        i = 1
-        while path.exists():
-            path = Path(cfg.run_dir) / f"{base}_{i}"
-            i += 1
-        path.mkdir(parents=True)
-        cfg.name = path.name
-    (path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
-    return path
-
-
-# ------------------------------------------------------------------------------------- env
 def make_env(cfg):
     """The training env: the cube task (env.make) or any registered gymnasium goal env."""
     if cfg.env_id:
@@ -371,7 +426,7 @@ def make_env(cfg):
 
     return cube_env.make(cfg.task, reward=cfg.reward, domain_randomization=cfg.domain_randomization,
                          xy_threshold=cfg.xy_threshold, ori_threshold=cfg.ori_threshold,
-                         reset_mode=cfg.reset_mode)
+                         reset_mode=cfg.reset_mode, physics=cfg.physics, robot=cfg.robot)
 
 
 def episode_length(env):
@@ -384,62 +439,21 @@ def episode_length(env):
     raise UsageError("the env has no episode length; register it with max_episode_steps=T.")
 
 
-def rollout(env, agent, n, T, explore, noise, rng, teacher=None, teacher_mask=None, det_mask=None):
-    """Run `n` episodes of T steps; returns (episodes dict for her.ReplayBuffer, stats dict).
-
-    episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
-    actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success
-    / xy_success (xy error <= xy_threshold, what r_xy of Eq. 3 rewards), mean pos_error / xy_error /
-    ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards).
-    With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
-    """
+def make_agent(cfg, env):
+    """A ddpg.DDPG sized from the env's spaces, with DDPGConfig fields taken from cfg by name."""
     space = env.observation_space
     od, gd = space["observation"].shape[0], space["desired_goal"].shape[0]
     ad = env.action_space.shape[0]
-    ep = {"obs": np.zeros((n, T + 1, od), np.float32), "ag": np.zeros((n, T + 1, gd), np.float32),
-          "g": np.zeros((n, T, gd), np.float32), "actions": np.zeros((n, T, ad), np.float32)}
-    keys = ("is_success", "pos_success", "ori_success", "xy_success", "pos_error", "xy_error", "ori_error",
-            "score")
-    stats = {k: np.full(n, np.nan) for k in keys}
-    t_env = t_act = 0.0
-    for i in range(n):
-        t0 = time.perf_counter()
-        o, _ = env.reset()
-        t_env += time.perf_counter() - t0
-        use_teacher = teacher is not None and bool(teacher_mask[i])
-        score, pos_err, xy_err, ori_err = 0.0, [], [], []
-        for t in range(T):
-            ep["obs"][i, t], ep["ag"][i, t], ep["g"][i, t] = (o["observation"], o["achieved_goal"],
-                                                              o["desired_goal"])
-            t0 = time.perf_counter()
-            if use_teacher:
-                a = teacher.act(o["observation"], o["desired_goal"], explore=not det_mask[i],
-                                noise_eps=noise[0], random_eps=noise[1], rng=rng)
-            else:
-                a = agent.act(o["observation"], o["desired_goal"], explore=explore,
-                              noise_eps=noise[0], random_eps=noise[1], rng=rng)
-            t1 = time.perf_counter()
-            o, r, terminated, truncated, info = env.step(a)
-            t_env += time.perf_counter() - t1
-            t_act += t1 - t0
-            ep["actions"][i, t] = a
-            score += float(info.get("rrc_score", r))
-            pos_err.append(info.get("pos_error", np.nan))
-            xy_err.append(info.get("xy_error", np.nan))
-            ori_err.append(info.get("ori_error", np.nan))
-            if terminated or (truncated and t < T - 1):
-                raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
-                                   "needs fixed-length goal envs (no termination).")
-        ep["obs"][i, T], ep["ag"][i, T] = o["observation"], o["achieved_goal"]
-        for k in ("is_success", "pos_success", "ori_success", "xy_success"):
-            stats[k][i] = float(info.get(k, np.nan))
-        stats["pos_error"][i], stats["ori_error"][i] = np.mean(pos_err), np.mean(ori_err)
-        stats["xy_error"][i] = np.mean(xy_err)
-        stats["score"][i] = score
-    return ep, stats, t_env, t_act
+    high = env.action_space.high
+    max_action = float(high[0])
+    if not np.allclose(high, max_action) or not np.allclose(env.action_space.low, -max_action):
+        raise RuntimeError("train.py needs a symmetric box action space with one bound for all dims.")
+    dcfg = ddpg.DDPGConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ddpg.DDPGConfig)
+                              if hasattr(cfg, f.name)})
+    bounds = getattr(env.unwrapped, "reward_bounds", None)
+    return ddpg.DDPG(od, gd, ad, max_action, dcfg, bounds), (od, gd, ad, max_action)
 
 
-# ------------------------------------------------------------------------------------- workers
 def seed_everything(seed):
     """The one place where seeding happens: python, numpy (global + Generator) and torch."""
     random.seed(seed)
@@ -466,30 +480,6 @@ def set_rng_state(rng, state):
     torch.set_rng_state(state["torch"])
 
 
-def make_agent(cfg, env):
-    """A ddpg.DDPG sized from the env's spaces, with DDPGConfig fields taken from cfg by name."""
-    space = env.observation_space
-    od, gd = space["observation"].shape[0], space["desired_goal"].shape[0]
-    ad = env.action_space.shape[0]
-    high = env.action_space.high
-    max_action = float(high[0])
-    if not np.allclose(high, max_action) or not np.allclose(env.action_space.low, -max_action):
-        raise RuntimeError("train.py needs a symmetric box action space with one bound for all dims.")
-    dcfg = ddpg.DDPGConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ddpg.DDPGConfig)
-                              if hasattr(cfg, f.name)})
-    bounds = getattr(env.unwrapped, "reward_bounds", None)
-    return ddpg.DDPG(od, gd, ad, max_action, dcfg, bounds), (od, gd, ad, max_action)
-
-
-def update_normalizer(agent, episodes, T, her_args, rng):
-    """Normalizer update from T HER-sampled transitions of the new episodes (FACTS 4.2).
-
-    o_norm sees the sampled obs, g_norm the (relabelled) goals; recompute_stats merges the local
-    sums across workers, so all workers hold the same mean and std afterwards.
-    """
-    agent.update_normalizer(her.sample_her_transitions(episodes, T, rng=rng, **her_args))
-
-
 def all_mean(values):
     """Average a dict of floats over all workers (NaN-aware: workers without a value are skipped)."""
     keys = sorted(values)
@@ -501,179 +491,187 @@ def all_mean(values):
     return {k: float(s[i] / c[i]) if c[i] > 0 else float("nan") for i, k in enumerate(keys)}
 
 
+def epoch_metrics(losses, explore, test, noise, epoch):
+    """This worker's numbers of one epoch (averaged over workers afterwards by all_mean)."""
+    local = {"explore_success": float(np.mean([st["is_success"] for st in explore])),
+             "noise_eps": noise[0], "random_eps": noise[1]}
+    if "teacher" in explore[0]:  # KT COLLECT: the share of exploration episodes the teacher drove
+        local["teacher_share"] = float(np.mean([st["teacher"] for st in explore]))
+    for k in ("critic_loss", "actor_loss", "q_mean"):  # a diverging critic shows first
+        v = float(np.mean([out[k] for out in losses]))
+        if not math.isfinite(v):
+            raise FloatingPointError(f"{k} became {v} in epoch {epoch}; the run stopped before saving, "
+                                     "so checkpoint.pt still holds the last good epoch.")
+        local[k] = v
+    if test is not None:
+        local.update({k: float(np.mean(v)) for k, v in test.items()})
+        local["success_rate"], local["test_score"] = local.pop("is_success"), local.pop("score")
+    return local
+
+
+# ------------------------------------------------------- stopping, timing, logs and checkpoints
+class StopFlag:
+    """A stop requested by a signal (SIGTERM / SIGINT, here or to the parent) or by --deadline.
+
+    requested() is checked at every cycle and agreed on by all workers (one all-reduce), so they
+    all stop at the same cycle; deadline_near() stops after an epoch when the next one would not
+    finish before the deadline. `reason` says why (None: another worker's reason).
+    """
+
+    def __init__(self, deadline, event=None):
+        self.deadline, self.event, self.signal, self.reason = deadline, event, None, None
+        self.last_epoch_s = 0.0
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, frame):
+        self.signal = signal.Signals(signum).name
+
+    def _agree(self, reason):
+        self.reason = reason
+        flag = torch.tensor([float(reason is not None)])
+        if dist.is_initialized():
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+    def _local_reason(self, margin_s):
+        if self.signal:
+            return self.signal
+        if self.event is not None and self.event.is_set():
+            return "parent"
+        if self.deadline is not None and time.time() + margin_s >= self.deadline:
+            return "the deadline"
+        return None
+
+    def requested(self):
+        return self._agree(self._local_reason(0.0))
+
+    def deadline_near(self):
+        return self._agree(self._local_reason(1.1 * self.last_epoch_s))
+
+
+def deadline_from(cfg, started):
+    """--hours H or --deadline HH:MM (the next such local time) as a time.time() value, or None."""
+    if cfg.hours is not None:
+        return started + 3600.0 * cfg.hours
+    if cfg.deadline is not None:
+        hh, mm = (int(x) for x in cfg.deadline.split(":"))
+        now = datetime.datetime.fromtimestamp(started)
+        at = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+        if at <= now:
+            at += datetime.timedelta(days=1)
+        return at.timestamp()
+    return None
+
+
+def stop_message(why, run_path, last_epoch, where=None):
+    """The one line printed after a clean stop."""
+    at = f" at epoch {where[0]} cycle {where[1]}" if where else ""
+    return (f"stopped by {why}{at}: {run_path / 'checkpoint.pt'} and the replay buffers hold epoch "
+            f"{last_epoch}; continue with: python train.py --resume {run_path}")
+
+
+class Clock:
+    """Seconds per part of an epoch: `with clock("update"): ...` adds to clock.seconds["update"]."""
+
+    def __init__(self):
+        self.start = time.perf_counter()
+        self.seconds = dict.fromkeys(TIME_PARTS, 0.0)
+
+    @contextlib.contextmanager
+    def __call__(self, part):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[part] += time.perf_counter() - t0
+
+
+TIME_PARTS = ("env", "act", "test", "normalizer", "sample", "update", "buffer")
+"""progress.csv time_<part> columns: exploration env steps and actions, test episodes, buffer store +
+normalizer, HER sampling, DDPG updates (with the worker sync), replay-buffer save."""
+
+
+class RunLog:
+    """Rank 0's files: progress.csv, checkpoint.pt / best.pt, TensorBoard events, the progress bar."""
+
+    def __init__(self, cfg, run_path, start_epoch):
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        self.cfg, self.run_path = cfg, run_path
+        self.writer = SummaryWriter(str(run_path), purge_step=start_epoch) if cfg.tensorboard else None
+        self.pbar = tqdm(total=(cfg.epochs - start_epoch) * cfg.cycles, unit="cycle", mininterval=1.0,
+                         dynamic_ncols=True, desc=run_path.name)
+        self.t_start, self.wall_before = time.time(), truncate_progress(run_path / "progress.csv",
+                                                                       start_epoch)
+
+    def epoch(self, w, epoch, metrics, states):
+        key = "success_rate" if self.cfg.test_rollouts else "explore_success"
+        score = metrics.get(key, float("nan"))
+        improved = math.isfinite(score) and score >= w.best
+        w.best = max(w.best, score) if math.isfinite(score) else w.best
+        row = {"epoch": epoch, "env_steps": w.env_steps,
+               "wall_time": round(self.wall_before + time.time() - self.t_start, 2),
+               **progress_fields(metrics, self.cfg)}
+        ckpt = make_checkpoint(w.agent, self.cfg, epoch, w.env_steps, states, {**row, "best": w.best})
+        ddpg.save_checkpoint(str(w.ckpt_path), ckpt)
+        if improved:
+            ddpg.save_checkpoint(str(self.run_path / "best.pt"), ckpt)
+        write_progress(self.run_path / "progress.csv", row)
+        if self.writer is not None:
+            for k, v in row.items():
+                if k != "epoch" and isinstance(v, (int, float)):
+                    self.writer.add_scalar(k, v, epoch)
+            self.writer.flush()
+        self.pbar.write(f"epoch {epoch}: success {row.get('success_rate', float('nan')):.3f} "
+                        f"test_score {row.get('test_score', float('nan')):.1f} "
+                        f"critic_loss {row['critic_loss']:.4f} env_steps {w.env_steps:,}")
+
+    def close(self):
+        self.pbar.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
 def make_checkpoint(agent, cfg, epoch, env_steps, rng_states, metrics):
-    """The ddpg-her-v1 checkpoint dict (CONTRACT.md, ddpg.py section) of the current agent."""
+    """The ddpg-her-v1 checkpoint dict (ddpg.build_checkpoint) of the current agent."""
     return ddpg.build_checkpoint(agent, task=None if cfg.env_id else cfg.task, env_id=cfg.env_id,
                                  epoch=epoch, env_steps=env_steps, config=dataclasses.asdict(cfg),
                                  rng={"workers": rng_states}, metrics=metrics)
 
 
-def worker(rank, world, cfg, run_path):
-    """One worker's whole training run (every worker executes the same loop)."""
-    torch.set_num_threads(1)
-    rng = seed_everything(cfg.seed + rank)
-    is_main = rank == 0
-    parent_pid = int(os.environ.get("TRAIN_PARENT_PID", "0"))  # set by launch(), not by torchrun
-    env = make_env(cfg)
-    T = episode_length(env)
-    agent, dims = make_agent(cfg, env)
-    mask, window = her.env_her_params(env, T)
-    reward_fn = env.unwrapped.compute_reward
-    her_args = {"future_p": cfg.future_p, "relabel_mask": mask, "goal_window": window,
-                "reward_fn": reward_fn}
-    buffer = her.ReplayBuffer(T, dims[0], dims[1], dims[2], size=cfg.buffer_size, rng=rng)
-
-    teacher = None
-    if cfg.kt:
-        import kt  # knowledge transfer (issue 4): only needed for --kt runs
-
-        if not cfg.resume or cfg.kt == "collect":  # a resumed student's weights come from its checkpoint
-            teacher = kt.build_student(cfg.kt, cfg.teacher, agent, kt.settings_from(cfg))
-    start_epoch, env_steps, best = 0, 0, -math.inf
-    ckpt_path = run_path / "checkpoint.pt"
-    if cfg.resume:
-        ckpt = ddpg.load_checkpoint(str(ckpt_path))
-        agent.load_state_dict(ckpt)
-        start_epoch, env_steps = ckpt["epoch"] + 1, ckpt["env_steps"]
-        best = ckpt.get("metrics", {}).get("best", -math.inf)
-        states = ckpt.get("rng", {}).get("workers") or []
-        if len(states) == world:
-            set_rng_state(rng, states[rank])
-    elif cfg.init_from:
-        agent.load_state_dict(ddpg.load_checkpoint(cfg.init_from))
-    ddpg.broadcast_from_rank0(agent)  # fresh inits differ across workers (seed + rank)
-    # first reset seeds the env (seed + rank); a resumed run draws a fresh env seed from its RNG
-    env.reset(seed=cfg.seed + rank if start_epoch == 0 else int(rng.integers(2**31)))
-
-    writer = pbar = None
-    if is_main:
-        from torch.utils.tensorboard import SummaryWriter
-        from tqdm import tqdm
-
-        writer = SummaryWriter(str(run_path), purge_step=start_epoch) if cfg.tensorboard else None
-        pbar = tqdm(total=(cfg.epochs - start_epoch) * cfg.cycles, unit="cycle", mininterval=1.0,
-                    dynamic_ncols=True, desc=run_path.name)
-    steps_per_epoch = (cfg.cycles * cfg.rollouts + cfg.test_rollouts) * T * world
-    t_start = time.time()
-    wall_before = 0.0
-    if is_main and cfg.resume and (run_path / "progress.csv").exists():
-        with open(run_path / "progress.csv") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < start_epoch]
-        wall_before = float(rows[-1]["wall_time"]) if rows else 0.0
-        (run_path / "progress.csv").unlink()
-        for r in rows:  # rows written after the last checkpoint are dropped (they get redone)
-            write_progress(run_path / "progress.csv", r)
-
-    for epoch in range(start_epoch, cfg.epochs):
-        t_epoch = time.perf_counter()
-        timing = {"env": 0.0, "act": 0.0, "learn": 0.0}
-        losses = {"actor_loss": [], "critic_loss": [], "q_mean": []}
-        explore_success, teacher_share = [], []
-        noise = (cfg.noise_eps, cfg.random_eps)
-        if cfg.kt:
-            noise = kt.exploration_noise(epoch, cfg)
-        for cycle in range(cfg.cycles):
-            if parent_pid and os.getppid() != parent_pid:
-                raise RuntimeError("the launching train.py process is gone; stopping this worker.")
-            tmask = dmask = None
-            if teacher is not None:
-                tmask, dmask = kt.teacher_episodes(epoch, cfg.rollouts, rng)
-                teacher_share.append(tmask)
-            episodes, st, te, ta = rollout(env, agent, cfg.rollouts, T, True, noise, rng,
-                                           teacher, tmask, dmask)
-            timing["env"] += te
-            timing["act"] += ta
-            explore_success.append(st["is_success"])
-            t0 = time.perf_counter()
-            buffer.store(episodes)
-            update_normalizer(agent, episodes, T, her_args, rng)
-            for _ in range(cfg.batches):
-                out = agent.update(buffer.sample(cfg.batch_size, rng=rng, **her_args))
-                for k, values in losses.items():
-                    v = float(out[k])
-                    if not math.isfinite(v):
-                        raise FloatingPointError(
-                            f"{k} became {v} at epoch {epoch} cycle {cycle}; the run stopped "
-                            f"before saving, so {ckpt_path} still holds the last good epoch.")
-                    values.append(v)
-            agent.soft_update()
-            timing["learn"] += time.perf_counter() - t0
-            if pbar is not None:
-                pbar.update(1)
-                done = env_steps + (cycle + 1) * cfg.rollouts * T * world
-                pbar.set_postfix_str(f"epoch {epoch} env steps {done:,} "
-                                     f"({(done - env_steps) / (time.perf_counter() - t_epoch):.0f}/s)")
-        # test: deterministic episodes, stored and fed to the normalizer as well (paper 90/10)
-        local = {"explore_success": float(np.mean(explore_success)),
-                 "noise_eps": noise[0], "random_eps": noise[1]}
-        if teacher_share:
-            local["teacher_share"] = float(np.mean(teacher_share))
-        if cfg.test_rollouts:
-            episodes, st, te, ta = rollout(env, agent, cfg.test_rollouts, T, False, noise, rng)
-            timing["env"] += te
-            timing["act"] += ta
-            t0 = time.perf_counter()
-            buffer.store(episodes)
-            update_normalizer(agent, episodes, T, her_args, rng)
-            timing["learn"] += time.perf_counter() - t0
-            local.update({"success_rate": np.mean(st["is_success"]), "test_score": np.mean(st["score"]),
-                          "pos_success": np.mean(st["pos_success"]),
-                          "ori_success": np.mean(st["ori_success"]),
-                          "pos_error": np.mean(st["pos_error"]), "ori_error": np.mean(st["ori_error"]),
-                          "xy_error": np.mean(st["xy_error"]), "xy_success": np.mean(st["xy_success"])})
-        local.update({k: float(np.mean(v)) for k, v in losses.items()})
-        local.update({f"time_{k}": v for k, v in timing.items()})
-        local["time_epoch"] = time.perf_counter() - t_epoch
-        metrics = all_mean(local)
-        env_steps += steps_per_epoch
-        states = [None] * world
-        dist.all_gather_object(states, rng_state(rng))
-        if is_main:
-            key = "success_rate" if cfg.test_rollouts else "explore_success"
-            score = metrics.get(key, float("nan"))
-            improved = math.isfinite(score) and score >= best
-            best = max(best, score) if math.isfinite(score) else best
-            row = {"epoch": epoch, "env_steps": env_steps,
-                   "wall_time": round(wall_before + time.time() - t_start, 2), **progress_fields(metrics, cfg)}
-            ckpt = make_checkpoint(agent, cfg, epoch, env_steps, states, {**row, "best": best})
-            ddpg.save_checkpoint(str(ckpt_path), ckpt)
-            if improved:
-                ddpg.save_checkpoint(str(run_path / "best.pt"), ckpt)
-            write_progress(run_path / "progress.csv", row)
-            if writer is not None:
-                for k, v in row.items():
-                    if k != "epoch":
-                        writer.add_scalar(k, v, epoch)
-                writer.flush()
-            pbar.write(f"epoch {epoch}: success {row.get('success_rate', float('nan')):.3f} "
-                       f"test_score {row.get('test_score', float('nan')):.1f} "
-                       f"critic_loss {row['critic_loss']:.4f} env_steps {env_steps:,}")
-    if is_main:
-        pbar.close()
-        if writer is not None:
-            writer.close()
-    if cfg.save_worker_states:
-        ddpg.save_checkpoint(str(run_path / f"worker{rank}.pt"),
-                             make_checkpoint(agent, cfg, cfg.epochs - 1, env_steps, [], {}))
-    dist.barrier()
-    env.close()
+def truncate_progress(path, start_epoch):
+    """Drop progress rows of epochs >= start_epoch (redone after a resume); returns their start time."""
+    if start_epoch == 0 or not path.exists():
+        return 0.0
+    with open(path) as f:
+        rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < start_epoch]
+    path.unlink()
+    for r in rows:
+        write_progress(path, r)
+    return float(rows[-1]["wall_time"]) if rows else 0.0
 
 
 PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "critic_loss", "q_mean",
             "time_epoch", "time_env", "time_act", "time_learn",
-            "xy_success", "xy_error", "pos_error")  # test episodes: progress before success_rate moves
+            # test episodes: progress before success_rate moves
+            "xy_success", "xy_error", "pos_error", *(f"time_{k}" for k in TIME_PARTS[2:]), "buffer_mb")
+
 PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error")
 
 
 def progress_fields(metrics, cfg):
     """The progress.csv columns after epoch/env_steps/wall_time (Pro runs add pose columns)."""
     row = {k: metrics[k] for k in PROGRESS if k in metrics and math.isfinite(metrics[k])}
+    if not cfg.env_id:
+        row["physics"] = cfg.physics  # a run may switch physics between resumes
     if cfg.task == "pro" and not cfg.env_id and "success_rate" in metrics:
         row.update({k: metrics[k] for k in PROGRESS_PRO if k in metrics})
         row["success"] = metrics["success_rate"]  # both position and orientation reached
     if cfg.kt:  # the exploration schedule of kt.py, and COLLECT's share of teacher episodes
         row.update({k: metrics[k] for k in ("noise_eps", "random_eps", "teacher_share") if k in metrics})
-    return {k: round(v, 6) for k, v in row.items()}
+    return {k: round(v, 6) if isinstance(v, float) else v for k, v in row.items()}
 
 
 def write_progress(path, row):
@@ -702,51 +700,168 @@ def write_progress(path, row):
         w.writerow(row)
 
 
-def _is_collective_error(e):
-    """True for errors that only say a peer went away (not the root cause of a failure)."""
-    text = f"{type(e).__name__} {e}".lower()
-    return isinstance(e, dist.DistError) or any(
-        s in text for s in ("gloo", "connection closed", "connection reset", "timed out", "broken pipe"))
-
-
-def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_pid):
-    """Spawned process: set up gloo, run the worker, report any failure to the parent."""
-    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
-                       "TRAIN_PARENT_PID": str(parent_pid)})
+def last_epoch(run_path):
+    """The last epoch in the run's progress.csv (-1 if none)."""
     try:
-        cfg = Config(**cfg_dict)
-        dist.init_process_group("gloo", init_method=init_method, rank=rank, world_size=world,
-                                timeout=datetime.timedelta(seconds=cfg.timeout))
-        worker(rank, world, cfg, Path(run_path))
-        dist.destroy_process_group()
-    except BaseException as e:  # noqa: BLE001 - everything is reported to the parent
-        errors.put((rank, time.time(), _is_collective_error(e), f"{type(e).__name__}: {e}",
-                    traceback.format_exc()))
-        sys.exit(1)
+        with open(run_path / "progress.csv") as f:
+            return max((int(r["epoch"]) for r in csv.DictReader(f)), default=-1)
+    except OSError:
+        return -1
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+# --------------------------------------------------------------------------------- command line
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """CLI misuse: one line on stderr, exit code 2, no usage dump."""
+        sys.stderr.write(f"train.py: error: {message} (see python train.py --help)\n")
+        sys.exit(2)
 
 
+def build_parser():
+    """argparse parser with one flag per Config field (--field-name); defaults are not filled in."""
+    epilog = "presets (--preset NAME, add --quick for a few-minute version):\n" + "\n".join(
+        f"  {k:17s} {d}" for k, (d, _) in PRESETS.items())
+    p = _Parser(description=__doc__.split("\n\n")[0], epilog=epilog,
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+                argument_default=argparse.SUPPRESS)
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        help_ = f"{f.metadata['help']} (default: {default})"
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_)
+        else:
+            typ = next(t for t in (*typing.get_args(f.type), f.type) if t is not type(None))
+            choices = CHOICES.get(f.name)
+            if choices:
+                help_ = f"{help_}; one of: {', '.join(choices)}"
+            p.add_argument(flag, type=typ, choices=choices, help=help_,
+                           metavar=f.name.upper() if choices else None)
+    return p
+
+
+def parse_config(argv=None):
+    """Config from the command line: defaults < preset < --quick < explicit flags (< --resume's file).
+
+    Raises UsageError for inconsistent settings; argparse itself exits 2 on malformed flags.
+    """
+    given = vars(build_parser().parse_args(argv))
+    if "resume" in given:
+        path = Path(given["resume"])
+        try:
+            saved = json.loads((path / "config.json").read_text())
+        except (OSError, ValueError):
+            raise UsageError(f"cannot read {path / 'config.json'}; --resume needs a run folder "
+                             "written by train.py (e.g. runs/position-s123).") from None
+        known = {f.name for f in dataclasses.fields(Config)}
+        cfg = Config(**{k: v for k, v in saved.items() if k in known})
+        for k in ("init_from", "benchmark", "hours", "deadline"):  # not carried over by a resume
+            setattr(cfg, k, Config.__dataclass_fields__[k].default)
+    else:
+        cfg = Config()
+        preset = given.get("preset", cfg.preset)
+        for k, v in PRESETS[preset][1].items():
+            setattr(cfg, k, v)
+        if given.get("quick", False):
+            for k, v in QUICK.items():
+                setattr(cfg, k, v)
+    for k, v in given.items():
+        setattr(cfg, k, v)
+    if cfg.kt and cfg.kt != "scratch" and not cfg.teacher and cfg.quick and SHIPPED_TEACHER.is_file():
+        cfg.teacher = str(SHIPPED_TEACHER)  # the KT quick presets default to the shipped policy
+    check_config(cfg)
+    return cfg
+
+
+def check_config(cfg):
+    """Refuse settings that cannot work, with one sentence naming the fix (UsageError)."""
+    for k in ("workers", "epochs", "cycles", "rollouts", "batches", "batch_size", "buffer_size"):
+        if getattr(cfg, k) < 1:
+            raise UsageError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(cfg, k)}.")
+    if cfg.test_rollouts < 0:
+        raise UsageError(f"--test-rollouts must be >= 0, got {cfg.test_rollouts}.")
+    if not 0.0 <= cfg.future_p <= 1.0:
+        raise UsageError(f"--future-p must be in [0, 1], got {cfg.future_p}.")
+    if cfg.timeout <= 0:
+        raise UsageError(f"--timeout must be positive, got {cfg.timeout}.")
+    if cfg.hours is not None and cfg.hours <= 0:
+        raise UsageError(f"--hours must be positive, got {cfg.hours}.")
+    if cfg.deadline is not None:
+        hh, _, mm = cfg.deadline.partition(":")
+        if not (hh.isdigit() and mm.isdigit() and int(hh) < 24 and int(mm) < 60):
+            raise UsageError(f"--deadline takes a local time HH:MM (e.g. 03:25), got {cfg.deadline!r}.")
+    if cfg.env_module and not cfg.env_id:
+        raise UsageError("--env-module only makes sense with --env-id ID.")
+    if cfg.env_id:
+        if cfg.kt:
+            raise UsageError("--kt works only on the cube tasks; drop --env-id or --kt.")
+        try:
+            if cfg.env_module:
+                importlib.import_module(cfg.env_module)
+            gym.spec(cfg.env_id)
+        except Exception as e:  # noqa: BLE001 - any import/registry failure is a user error here
+            raise UsageError(f"cannot find env {cfg.env_id!r} ({type(e).__name__}: {e}); register it "
+                             "or pass --env-module with the package that does.") from None
+    if cfg.kt:
+        if cfg.task != "pro":
+            raise UsageError(f"--kt {cfg.kt} transfers to the Pro task; add --task pro.")
+        if cfg.kt != "scratch" and not cfg.teacher and not cfg.resume:
+            raise UsageError(f"--kt {cfg.kt} needs --teacher CKPT (a position-task checkpoint).")
+        if cfg.init_from:
+            raise UsageError("--init-from and --kt both set the starting weights; use only one.")
+        if cfg.teacher:
+            import kt  # refuses a teacher of the wrong task or observation / action layout
+
+            kt.load_teacher(cfg.teacher, what="--teacher")
+    if cfg.preset == "dr-tune" and not cfg.init_from and not cfg.resume:
+        raise UsageError("preset dr-tune tunes a trained agent; add --init-from CKPT (a non-DR run's "
+                         "checkpoint).")
+    if cfg.init_from and not cfg.resume:
+        ddpg.load_checkpoint(cfg.init_from, what="--init-from",
+                             **({"env_id": cfg.env_id} if cfg.env_id else {"task": cfg.task}))
+    if cfg.resume:
+        ddpg.load_checkpoint(Path(cfg.resume) / "checkpoint.pt", what="--resume")
+
+
+def prepare_run(cfg):
+    """Create <run_dir>/<name>/ and write config.json (or reuse the folder on --resume)."""
+    if cfg.resume:
+        path = Path(cfg.resume)
+    else:
+        base = cfg.name or f"{cfg.preset}{'-quick' if cfg.quick else ''}-s{cfg.seed}"
+        path = Path(cfg.run_dir) / base
+        if cfg.name and path.exists():
+            raise UsageError(f"{path} already exists; pick another --name or continue it with "
+                             f"--resume {path}.")
+        i = 1
+        while path.exists():
+            path = Path(cfg.run_dir) / f"{base}_{i}"
+            i += 1
+        path.mkdir(parents=True)
+        cfg.name = path.name
+    (path / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    return path
+
+
+# ----------------------------------------------------------------------------- worker processes
 def launch(cfg):
     """Run training with cfg.workers local processes; returns the run folder.
 
     The parent watches the workers: when one raises or dies, all are stopped (within about a
     second) and RuntimeError names the worker and the cause. Checkpoints are atomic, so the last
-    one stays loadable.
+    one stays loadable. SIGTERM / SIGINT ask the workers to stop at their next cycle (the last
+    finished epoch's checkpoint and buffers stay); they are killed if not done in STOP_GRACE_S.
     """
     run_path = prepare_run(cfg)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MKL_NUM_THREADS", "1")
     ctx = mp.get_context("spawn")
-    errors = ctx.Queue()
+    errors, stop_event = ctx.Queue(), ctx.Event()
     init = f"tcp://127.0.0.1:{_free_port()}"
+    stop_at = deadline_from(cfg, time.time())
     procs = [ctx.Process(target=_worker_entry, name=f"worker{r}",
                          args=(r, cfg.workers, dataclasses.asdict(cfg), str(run_path), init, errors,
-                               os.getpid()))
+                               os.getpid(), stop_event, stop_at))
              for r in range(cfg.workers)]
     for p in procs:
         p.start()
@@ -754,17 +869,15 @@ def launch(cfg):
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     try:
-        while True:
-            codes = [p.exitcode for p in procs]
-            if all(c == 0 for c in codes):
-                break
-            if any(c not in (None, 0) for c in codes):
-                time.sleep(1.0)  # let the other workers' reports arrive, then pick the root cause
-                failure = _root_cause(procs, errors)
-                break
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        failure = "interrupted (Ctrl-C or SIGTERM)"
+        failure = _watch(procs, errors)
+    except KeyboardInterrupt as e:
+        stop_event.set()
+        try:
+            failure = _watch(procs, errors, time.time() + STOP_GRACE_S)
+        except KeyboardInterrupt:
+            failure = "interrupted twice"
+        if not failure:
+            print(stop_message(str(e) or "SIGINT", run_path, last_epoch(run_path)), flush=True)
     finally:
         _stop(procs)
         if main_thread:
@@ -776,8 +889,25 @@ def launch(cfg):
     return run_path
 
 
+STOP_GRACE_S = 30.0
+"""Seconds the workers get to stop cleanly after SIGTERM / SIGINT (a cycle takes a few seconds)."""
+
+
+def _watch(procs, errors, until=None):
+    """Wait until all workers exit; returns None if all exited 0, else the failure's description."""
+    while until is None or time.time() < until:
+        codes = [p.exitcode for p in procs]
+        if all(c == 0 for c in codes):
+            return None
+        if any(c not in (None, 0) for c in codes):
+            time.sleep(1.0)  # let the other workers' reports arrive, then pick the root cause
+            return _root_cause(procs, errors)
+        time.sleep(0.2)
+    return f"the workers did not stop within {STOP_GRACE_S:.0f} s of the stop signal"
+
+
 def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def _root_cause(procs, errors):
@@ -820,6 +950,35 @@ def _stop(procs):
             p.join()
 
 
+def _is_collective_error(e):
+    """True for errors that only say a peer went away (not the root cause of a failure)."""
+    text = f"{type(e).__name__} {e}".lower()
+    return isinstance(e, dist.DistError) or any(
+        s in text for s in ("gloo", "connection closed", "connection reset", "timed out", "broken pipe"))
+
+
+def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_pid, stop_event, stop_at):
+    """Spawned process: set up gloo, run the worker, report any failure to the parent."""
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
+                       "TRAIN_PARENT_PID": str(parent_pid)})
+    try:
+        cfg = Config(**cfg_dict)
+        dist.init_process_group("gloo", init_method=init_method, rank=rank, world_size=world,
+                                timeout=datetime.timedelta(seconds=cfg.timeout))
+        worker(rank, world, cfg, Path(run_path), stop_event, stop_at)
+        dist.destroy_process_group()
+    except BaseException as e:  # noqa: BLE001 - everything is reported to the parent
+        errors.put((rank, time.time(), _is_collective_error(e), f"{type(e).__name__}: {e}",
+                    traceback.format_exc()))
+        sys.exit(1)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def run_torchrun(cfg):
     """Entry under torchrun: the world comes from RANK / WORLD_SIZE / MASTER_ADDR (env://)."""
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
@@ -832,7 +991,7 @@ def run_torchrun(cfg):
     dist.broadcast_object_list(box, 0)
     cfg = Config(**box[1])
     try:
-        worker(rank, world, cfg, Path(box[0]))
+        worker(rank, world, cfg, Path(box[0]), stop_at=deadline_from(cfg, time.time()))
     except Exception as e:
         sys.stderr.write(f"train.py: worker {rank} failed: {type(e).__name__}: {e}\n")
         raise
@@ -840,13 +999,14 @@ def run_torchrun(cfg):
     return Path(box[0])
 
 
-# ------------------------------------------------------------------------------------- benchmark
+# -------------------------------------------------------------------- benchmark and entry point
 def benchmark(cfg):
     """End-to-end env steps/s with 1 and 2 workers, and the learner's share of an epoch.
 
     Runs one epoch at the given settings (default here: 5 cycles of the paper's 2 rollouts and 40
-    updates, 1 test episode: the paper's 10 % share of test steps) and reads progress.csv: steps/s = env steps / epoch time;
-    learner_share = time_learn / time_epoch; learner_over_env = (time_epoch - time_env) / time_env
+    updates, 1 test episode: the paper's 10 % share of test steps) and reads progress.csv:
+    steps/s = env steps / epoch time; learner_share = time_learn / time_epoch;
+    learner_over_env = (time_epoch - time_env) / time_env
     (everything that is not env stepping: acting, HER sampling, updates, syncs, normalizer, logging).
     """
     out = {}
@@ -897,7 +1057,8 @@ def main(argv=None):
     except RuntimeError as e:
         sys.stderr.write(f"train.py: {e}\n")
         return 1
-    print(f"run finished: {path}")
+    if last_epoch(path) == cfg.epochs - 1:
+        print(f"run finished: {path}")
     return 0
 
 
