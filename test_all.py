@@ -1807,12 +1807,18 @@ for _id, _kw in {"TrainPoint-v0": {}, "TrainPointRaise-v0": {"fail_rank": 1, "fa
     gym.register(_id, entry_point=_TrainPointEnv, max_episode_steps=_TRAIN_T, kwargs=_kw)
 
 
-def _train_run(tmp_path, *args, launcher=None, timeout=120):
-    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess."""
+def _train_subprocess_env():
+    """os.environ for a train.py subprocess: this folder importable, no torchrun variables."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent),
                                                         str(_TRAIN_ROOT)]))
     for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(k, None)
+    return env
+
+
+def _train_run(tmp_path, *args, launcher=None, timeout=120):
+    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess."""
+    env = _train_subprocess_env()
     cmd = (launcher or [sys.executable]) + [str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
                                             "--no-tensorboard", *args]
     return subprocess.run(cmd, cwd=_TRAIN_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
@@ -1916,9 +1922,7 @@ _TRAIN_SLOW[_TRAIN_SLOW.index("--cycles") + 1] = "20"  # 41 episodes of 10 steps
 
 
 def _train_popen(tmp_path, *args):
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent))
-    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
-        env.pop(k, None)
+    env = _train_subprocess_env()
     return subprocess.Popen([sys.executable, str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
                              "--no-tensorboard", *args], cwd=_TRAIN_ROOT, env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
