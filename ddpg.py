@@ -17,9 +17,9 @@ One minibatch update (reference ddpg_agent_rrc.py `_update_network`), with targe
 where (low, high) are the env's per-step reward bounds (e.g. paper position task low = -1 - 20 *
 0.0675, high = 0; the reference code clamps to a hand-set -50 per sparse term instead, see the
 README's "Deviations from the reference code" table, row clip_return), no terminal masking (the
-episode is a time limit), and g_{t+1} = g_t (paper, "Goal trajectories"). Order: actor backward ->
-(grad sync) -> actor Adam step, then critic backward -> (grad sync) -> critic Adam step; the actor
-loss sees the critic from before this minibatch's critic step. Targets are soft-updated once per
+episode is a time limit), and g_{t+1} = g_t (paper, "Goal trajectories"). Both losses use the
+networks from before this minibatch: actor and critic backward -> (one grad sync) -> both Adam
+steps (the reference's actor-then-critic order gives the same result). Targets are soft-updated once per
 cycle (after the cycle's minibatches, as the reference code):
 
     theta' <- polyak * theta' + (1 - polyak) * theta,   polyak = 0.95.
@@ -339,16 +339,15 @@ class DDPG:
         q_pi = self.critic(x, pi)
         self.critic.requires_grad_(True)
         actor_loss = -q_pi.mean() + c.action_l2 * (pi / self.max_action).pow(2).mean()
-        grads = c.sync == "grads" and _distributed()
+        # Both losses are computed from the same pre-update networks, so both gradients can be taken
+        # before either step: one all-reduce for both under --sync grads.
         self.actor_optim.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        if grads:
-            average_gradients(self.actor)
-        self.actor_optim.step()
         self.critic_optim.zero_grad(set_to_none=True)
+        actor_loss.backward()
         critic_loss.backward()
-        if grads:
-            average_gradients(self.critic)
+        if c.sync == "grads" and _distributed():
+            average_gradients(self.actor, self.critic)
+        self.actor_optim.step()
         self.critic_optim.step()
         if c.sync == "params" and _distributed():
             average_parameters(self.actor, self.critic)

@@ -62,6 +62,7 @@ code" table.
 import argparse
 import bisect
 import contextlib
+import ctypes
 import functools
 import hashlib
 import importlib.util
@@ -79,12 +80,36 @@ from dataclasses import dataclass, fields
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
-import pybullet_data
 from scipy import stats
 from scipy.optimize import nnls
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
+
+
+@contextlib.contextmanager
+def quiet_output():
+    """Send what third-party imports print to /dev/null at the file-descriptor level: pybullet's
+    "pybullet build time" line (C printf) and the deprecated gym's "unmaintained" notice."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved, devnull = (os.dup(1), os.dup(2)), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        ctypes.CDLL(None).fflush(None)  # C stdio buffers (pybullet's printf) also go to /dev/null
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
+with quiet_output():
+    import pybullet as p  # noqa: E402 (imported quietly, see quiet_output)
+    import pybullet_data  # noqa: E402
 
 # --------------------------------------------------------------------------------------------------
 # Constants of the official simulator and tasks (trifinger_simulation 2.0.0)
@@ -1037,7 +1062,7 @@ def _run_reference(actions, states=None, steps_per_action=STEP_SIZE):
     one zero-torque step, then per 1 kHz step append_desired_action + the observation built."""
     import warnings
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), quiet_output():
         warnings.simplefilter("ignore")
         from trifinger_simulation import TriFingerPlatform
         from trifinger_simulation.tasks import move_cube

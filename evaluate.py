@@ -33,8 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import ctypes
-import importlib.util
 import json
 import math
 import multiprocessing as mp
@@ -42,7 +40,7 @@ import os
 import shlex
 import subprocess
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -50,38 +48,14 @@ import torch
 from tqdm import tqdm
 
 import ddpg
+import env  # quiet: env.py imports pybullet without its banner
 from ddpg import UsageError
 
 ROOT = Path(__file__).resolve().parent
 PRETRAINED = ROOT / "pretrained" / "position.pt"
-RRC_AGENT_STEPS = 2400  # agent steps of one RRC 2021 episode: 120,000 simulator steps / 50
+RRC_AGENT_STEPS = env.RRC_EPISODE_LENGTH // env.STEP_SIZE  # 2400 actions: one RRC 2021 episode
 QUICK_EPISODES, QUICK_AGENT_STEPS = 2, 400  # --quick: 2 trajectories of 400 actions
 PROGRESS_CHUNK = 20  # agent steps (1 s of robot time) between progress-bar updates
-
-
-@contextlib.contextmanager
-def quiet_imports():
-    """Send what third-party imports print to /dev/null at the file-descriptor level: gym's
-    "Gym has been unmaintained" notice and pybullet's "pybullet build time" line (C printf)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved, devnull = (os.dup(1), os.dup(2)), os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        ctypes.CDLL(None).fflush(None)  # C stdio buffers (pybullet's printf) also go to /dev/null
-        os.dup2(saved[0], 1)
-        os.dup2(saved[1], 2)
-        for fd in (*saved, devnull):
-            os.close(fd)
-
-
-with quiet_imports():
-    import env
 
 
 # == The RRC 2021 protocol: one episode ======================================================
@@ -189,27 +163,32 @@ def trajectories_for(task, n, seed, goal_duration=None):
     return [env.sample_rrc_trajectory(task, rng, goal_duration) for _ in range(n)]
 
 
+def _flag(default, help):
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class EvalSettings:
-    """Settings of one evaluation; each is the CLI flag of that name (its help: parse_args)."""
+    """Settings of one evaluation; each field is the CLI flag of that name, with this help."""
 
-    episodes: int = 15
-    seed: int = 0
-    task: str | None = None
-    dr: bool = False
-    stuck: bool = False
-    agent_steps: int = RRC_AGENT_STEPS
-    workers: int = 0
-    goal_duration: int | None = None
-    physics: str = "official"
+    episodes: int = _flag(15, "goal trajectories (default 15, as the paper; its Table 1 uses 10)")
+    seed: int = _flag(0, "trajectory seed: the same seed gives the same trajectories (default 0)")
+    task: str | None = _flag(None, "default: the checkpoint's task (position for baselines)")
+    dr: bool = _flag(False, "domain-randomised simulation (stand-in for the real robot)")
+    stuck: bool = _flag(False, "real-robot stuck heuristic: 7 random actions after 50 steps > 4 cm off in xy")
+    agent_steps: int = _flag(RRC_AGENT_STEPS, "actions per episode (default 2400 = 120,000 simulator steps; "
+                                              "fewer truncates)")
+    workers: int = _flag(0, "parallel episodes (default 0: the available cores)")
+    goal_duration: int | None = _flag(None, "simulator steps per goal instead of the RRC 2021 schedule (the "
+                                            "reference Pro test script used 5000)")
+    physics: str = _flag("official", "collision geometry: official (default; the paper's protocol) or fast "
+                                     "(train.py --physics fast; labelled as not comparable)")
 
 
-_STEPS_DONE = None  # in a worker process: the multiprocessing.Value of agent steps done (progress bar)
+CHOICES = {"task": env.TASKS, "physics": env.PHYSICS_CHOICES}
 
 
-def _init_worker(counter):
-    global _STEPS_DONE
-    _STEPS_DONE = counter
+_STEPS_DONE = None  # the multiprocessing.Value of agent steps done, shared with forked workers (bar)
 
 
 def _count_steps(k):
@@ -236,13 +215,14 @@ def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="s
     if workers == 1:
         results = [_episode_job(*job, on_steps=bar.update) for job in jobs]
     else:
+        global _STEPS_DONE
         ctx = mp.get_context("fork")
-        counter = ctx.Value("q", 0)
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
+        _STEPS_DONE = ctx.Value("q", 0)  # before the fork: every worker inherits it
+        with ctx.Pool(workers) as pool:
             pending = pool.starmap_async(_episode_job, jobs, chunksize=1)
             while not pending.ready():
                 pending.wait(0.5)
-                bar.update(counter.value - bar.n)
+                bar.update(_STEPS_DONE.value - bar.n)
             results = pending.get()
     bar.update(bar.total - bar.n)
     bar.close()
@@ -324,9 +304,6 @@ def cmd_evaluate(args):
         raise UsageError("--episodes and --agent-steps must be at least 1.")
     if video and Path(video).suffix.lower() not in (".gif", ".mp4"):
         raise UsageError(f"--video {video}: use a file name ending in .gif or .mp4.")
-    if video and Path(video).suffix.lower() == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
-        raise UsageError("writing .mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg); "
-                         "or pass a .gif file name.")
     if args.ckpt is not None:
         task = checkpoint_task(args.ckpt, s.task, goal_only=args.position_goal_only)
         spec = ("checkpoint", args.ckpt, args.position_goal_only)
@@ -748,25 +725,16 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(
         description="RRC 2021 evaluation of a policy, and one command per paper table/figure.",
         epilog="With no CKPT: evaluates pretrained/position.pt on 1 trajectory and writes a short video.")
-    p.set_defaults(**asdict(EvalSettings()))  # the EvalSettings flags take their defaults from there
     add = p.add_argument
     add("ckpt", nargs="?", help="checkpoint.pt written by train.py")
-    add("--episodes", type=int, help="goal trajectories (default 15, as the paper; its Table 1 uses 10)")
-    add("--seed", type=int, help="trajectory seed: the same seed gives the same trajectories (default 0)")
-    add("--task", choices=("position", "pro"), help="default: the checkpoint's task (position for baselines)")
     add("--policy", choices=("zero", "random"), help="evaluate a baseline instead of a checkpoint")
-    add("--dr", action="store_true", help="domain-randomised simulation (stand-in for the real robot)")
-    add("--stuck", action="store_true",
-        help="real-robot stuck heuristic: 7 random actions after 50 steps > 4 cm off in xy")
-    add("--physics", choices=("official", "fast"), help="collision geometry: official (default; the paper's "
-        "protocol) or fast (train.py --physics fast; labelled as not comparable)")
+    for f in fields(EvalSettings):
+        kind = {"action": "store_true"} if f.type == "bool" else {"type": int if "int" in f.type else str,
+                                                                  "choices": CHOICES.get(f.name)}
+        add("--" + f.name.replace("_", "-"), default=f.default, help=f.metadata["help"], **kind)
     add("--json", help="write every episode (goal trajectory, score, deviations) to this file")
     add("--video", help="record episode 1 to FILE.gif or FILE.mp4 (CPU renderer, goal shown)")
     add("--video-seconds", type=int, default=10, help="length of the video clip (default 10)")
-    add("--agent-steps", type=int, help="actions per episode (default 2400 = 120,000 steps; fewer truncates)")
-    add("--workers", type=int, help="parallel episodes (default: available cores)")
-    add("--goal-duration", type=int, help="simulator steps per goal instead of the RRC 2021 schedule (the "
-        "reference Pro test script used 5000)")
     add("--position-goal-only", action="store_true",
         help="allow a position policy on --task pro, fed the goal's xyz only (Table 4 TEACHER)")
     add("--table", choices=tuple(TABLES), help="print a paper table beside ours")

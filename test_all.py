@@ -154,6 +154,8 @@ evaluate.py
 README
   every command it shows names existing paths and parses
     -> test_readme_every_command_names_existing_paths_and_parses
+  our commands print no third-party import banners (pybullet build time, gym's notice)
+    -> test_readme_commands_print_no_third_party_banners
 """
 
 import copy
@@ -1434,6 +1436,13 @@ def test_ddpg_two_workers_stay_identical_with_params_and_grads_sync(tmp_path):
         if sync == "params":  # oracle: the synced parameters are the mean of the two solo updates
             np.testing.assert_allclose(r0["params_after_first"], (solo[0] + solo[1]) / 2, rtol=1e-5,
                                        atol=1e-6)
+        else:  # oracle: mean of the two gradients = the gradient of one update on both batches together
+            agent = _ddpg_agent(seed=0, sync=sync)
+            agent.load_state_dict(r0["grads_start"])
+            b0, b1 = r0["grads_batches"][0], r1["grads_batches"][0]
+            agent.update({k: np.concatenate([b0[k], b1[k]]) for k in b0})
+            np.testing.assert_allclose(r0["grads_after_first"], ddpg.parameters_fingerprint(agent),
+                                       rtol=1e-4, atol=1e-6)
     # normalizer: both workers hold the reference's averaged statistics (sums / world, count starts at 1)
     d0, d1 = r0["norm_data"], r1["norm_data"]
     count = 1 + (len(d0) + len(d1)) / 2
@@ -2453,6 +2462,22 @@ def test_readme_every_command_names_existing_paths_and_parses(monkeypatch):
                     raise _Parsed(None) from None
                 raise AssertionError(f"README command does not parse (exit {e.code}): {line}") from None
 
+
+@pytest.mark.slow
+def test_readme_commands_print_no_third_party_banners():
+    """Our modules import pybullet (and, in env.py's reference loop, the deprecated gym through
+    trifinger_simulation) without their banners; control: a bare `import pybullet` prints one."""
+    def output(code):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                           cwd=Path(__file__).resolve().parent)
+        assert r.returncode == 0, r.stderr
+        return r.stdout + r.stderr
+
+    control = output("import pybullet, trifinger_simulation")  # the banners exist without quiet_output
+    assert "pybullet build time" in control and "unmaintained" in control, control
+    ours = output("import env, evaluate, kt, train\n"
+                  "with env.quiet_output():\n    import trifinger_simulation\nprint('imported')")
+    assert ours.strip() == "imported", ours
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
