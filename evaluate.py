@@ -276,9 +276,7 @@ def print_evaluation(results, task, spec, s, quick=False):
         random_steps = ", ".join(str(r["random_steps"]) for r in results)
         print(f"random steps taken by the stuck heuristic: {random_steps}")
     notes = ((QUICK_NOTE, quick), (TRUNC_NOTE, not full and not quick), (FAST_NOTE, s.physics == "fast"))
-    for note, applies in notes:
-        if applies:
-            print(note)
+    print("".join(note + "\n" for note, applies in notes if applies), end="")
 
 
 def cmd_evaluate(args):
@@ -396,16 +394,8 @@ FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers)
 # == Runs: where they live, how each is trained, their evaluations at table scale ============
 def read_progress(path):
     """progress.csv -> dict of column name -> float array (empty or non-numeric cells become nan)."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-
-    def number(x):
-        try:
-            return float(x)
-        except (TypeError, ValueError):
-            return math.nan
-
-    return {k: np.asarray([number(r[k]) for r in rows]) for k in (rows[0].keys() if rows else [])}
+    data = np.genfromtxt(path, delimiter=",", names=True, ndmin=1)
+    return {name: data[name].astype(float) for name in data.dtype.names}
 
 
 class Tables:
@@ -561,20 +551,14 @@ def table1(t: Tables):
 
 def table2(t: Tables):
     """Table 2: three seeds of the paper method, simulation column (real robots: paper only)."""
-    p, robots, w = PAPER["table2"], ("Robch1", "Robch5", "Robch6", "Sim"), 9 * 4 + 12  # a seed's columns
-    ours = {seed: _mean(t.episodes("position", seed)) for seed in SEEDS}
+    p, robots = PAPER["table2"], ("Robch1", "Robch5", "Robch6", "Sim", "Avg")
+    lines = [f"Table 2: mean score over 15 trajectories (paper) | {t.scale(15)} (ours, simulation only).",
+             _row("Seed", robots + ("Sim (ours)",), 8, 12)]
+    ours = [_mean(t.episodes("position", seed)) for seed in SEEDS]
+    lines += [_row(s, [f"{p[s][r]:,}" for r in robots] + [_f(o)], 8, 12) for s, o in zip(SEEDS, ours)]
     (rm, rs), (sm, ss) = p["average"]["Real robots"], p["average"]["Sim"]
-    averages = (f"{rm:,} +- {rs:,}", f"{sm:,} +- {ss:,}", _ms(list(ours.values())))
-    lines = [(f"Table 2: seeds 0, 123, 200; mean score over 15 trajectories (paper) | {t.scale(15)} (ours, "
-             "simulation only)."),
-             f"{'':<8}" + "".join(f"{'Seed ' + str(s):^{w}}|" for s in SEEDS) + f"{'Average over seeds':^48}",
-             _row("Robot", [_row("", robots, 0, 9) + f"{'Sim (ours)':>11} |" for _ in SEEDS], 8, 0)
-             + _row("", ("Real robots", "Sim", "Sim (ours)"), 0, 16),
-             _row("Reward", [_row("", [f"{p[s][r]:,}" for r in robots], 0, 9) + f"{_f(ours[s]):>11} |"
-                             for s in SEEDS], 8, 0) + _row("", averages, 0, 16),
-             _row("Avg", [f"{p[s]['Avg']:>22,}{'':>26}|" for s in SEEDS], 8, 0),
-             (f"Ours: mean over {t.scale(15)} in standard simulation; average over seeds = mean +- SD "
-              "(ddof=1) of the three seed means.")]
+    lines += [f"Average over seeds: real robots {rm:,} +- {rs:,} and Sim {sm:,} +- {ss:,} (paper); Sim "
+              f"{_ms(ours)} (ours: mean +- SD, ddof=1, of the three seed means)."]
     return t.footer(lines)
 
 

@@ -2277,14 +2277,13 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path):
     _evaluate_fake_run(runs, "position-s123", [-7000.0])
     t = evaluate.Tables(runs, progress=False)
     out = evaluate.table2(t).splitlines()
-    assert out[0].startswith("Table 2")
-    assert "Seed 0" in out[1] and "Seed 123" in out[1] and "Average over seeds" in out[1]
-    reward = next(line for line in out if line.startswith("Reward"))
-    blocks = reward.split("|")
-    assert "-5,447" in blocks[0] and "-5,500" in blocks[0]  # paper Sim and our mean, seed 0
-    assert "-6,376" in blocks[1] and "-7,000" in blocks[1]
-    assert "-7,277" in blocks[2] and blocks[2].split()[-1] == "-"  # seed 200 missing
-    assert "-6,367 +- 920" in blocks[3] and blocks[3].split()[-1] == "-"  # no average without all seeds
+    assert out[0].startswith("Table 2") and out[1].split()[0] == "Seed"
+    rows = {line.split()[0]: line.split()[1:] for line in out[2:5]}  # Robch1 5 6, Sim, Avg (paper), ours
+    assert rows["0"] == ["-12,175", "-11,300", "-9,913", "-5,447", "-11,129", "-5,500"]
+    assert rows["123"][3:] == ["-6,376", "-9,417", "-7,000"]
+    assert rows["200"][3] == "-7,277" and rows["200"][-1] == "-"  # seed 200 missing
+    average = next(line for line in out if line.startswith("Average over seeds"))
+    assert "-6,367 +- 920" in average and "Sim - (ours" in average  # no average without all seeds
     cmds = [line.strip() for line in out if line.strip().startswith("python train.py")]
     assert cmds == ["python train.py --preset position --seed 200 --run-dir " + str(runs)
                     + " --name position-s200"]
