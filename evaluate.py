@@ -40,7 +40,7 @@ import os
 import shlex
 import subprocess
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +50,7 @@ from tqdm import tqdm
 import ddpg
 import env  # quiet: env.py imports pybullet without its banner
 from ddpg import UsageError
+from train import arg  # a settings field with its --help text, as train.py's Config
 
 ROOT = Path(__file__).resolve().parent
 PRETRAINED = ROOT / "pretrained" / "position.pt"
@@ -163,25 +164,21 @@ def trajectories_for(task, n, seed, goal_duration=None):
     return [env.sample_rrc_trajectory(task, rng, goal_duration) for _ in range(n)]
 
 
-def _flag(default, help):
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class EvalSettings:
     """Settings of one evaluation; each field is the CLI flag of that name, with this help."""
 
-    episodes: int = _flag(15, "goal trajectories (default 15, as the paper; its Table 1 uses 10)")
-    seed: int = _flag(0, "trajectory seed: the same seed gives the same trajectories (default 0)")
-    task: str | None = _flag(None, "default: the checkpoint's task (position for baselines)")
-    dr: bool = _flag(False, "domain-randomised simulation (stand-in for the real robot)")
-    stuck: bool = _flag(False, "real-robot stuck heuristic: 7 random actions after 50 steps > 4 cm off in xy")
-    agent_steps: int = _flag(RRC_AGENT_STEPS, "actions per episode (default 2400 = 120,000 simulator steps; "
+    episodes: int = arg(15, "goal trajectories (default 15, as the paper; its Table 1 uses 10)")
+    seed: int = arg(0, "trajectory seed: the same seed gives the same trajectories (default 0)")
+    task: str | None = arg(None, "default: the checkpoint's task (position for baselines)")
+    dr: bool = arg(False, "domain-randomised simulation (stand-in for the real robot)")
+    stuck: bool = arg(False, "real-robot stuck heuristic: 7 random actions after 50 steps > 4 cm off in xy")
+    agent_steps: int = arg(RRC_AGENT_STEPS, "actions per episode (default 2400 = 120,000 simulator steps; "
                                               "fewer truncates)")
-    workers: int = _flag(0, "parallel episodes (default 0: the available cores)")
-    goal_duration: int | None = _flag(None, "simulator steps per goal instead of the RRC 2021 schedule (the "
+    workers: int = arg(0, "parallel episodes (default 0: the available cores)")
+    goal_duration: int | None = arg(None, "simulator steps per goal instead of the RRC 2021 schedule (the "
                                             "reference Pro test script used 5000)")
-    physics: str = _flag("official", "collision geometry: official (default; the paper's protocol) or fast "
+    physics: str = arg("official", "collision geometry: official (default; the paper's protocol) or fast "
                                      "(train.py --physics fast; labelled as not comparable)")
 
 
@@ -276,7 +273,9 @@ def print_evaluation(results, task, spec, s, quick=False):
         random_steps = ", ".join(str(r["random_steps"]) for r in results)
         print(f"random steps taken by the stuck heuristic: {random_steps}")
     notes = ((QUICK_NOTE, quick), (TRUNC_NOTE, not full and not quick), (FAST_NOTE, s.physics == "fast"))
-    print("".join(note + "\n" for note, applies in notes if applies), end="")
+    for note, applies in notes:
+        if applies:
+            print(note)
 
 
 def cmd_evaluate(args):
