@@ -108,11 +108,10 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
 class StuckHeuristic:
     """Real-robot stuck heuristic (paper "Real robot evaluation"; the reference evaluate_stage1.py).
 
-    A counter c counts consecutive agent steps whose xy error against the goal the action was
-    chosen for exceeds ``threshold`` (0.04 m in the reference code; the paper says "not reached the
-    goal's xy"); any step within it resets c to 0. While c >= ``fails`` (50) the action is replaced
-    by a uniform random one; once c > fails + 5 the counter restarts at 0 after that random action.
-    This gives 7 random steps (c = 50 ... 56) per stuck event.
+    A counter c counts consecutive agent steps whose xy error (against the goal the action was chosen
+    for) exceeds ``threshold`` (0.04 m in the reference code); a step within it resets c to 0. While
+    c >= ``fails`` (50) the action is uniform random; once c > fails + 5 the counter restarts at 0 after
+    that random action: 7 random steps (c = 50 ... 56) per stuck event.
     """
 
     def __init__(self, threshold=0.04, fails=50, rand_actions=5):
@@ -120,11 +119,10 @@ class StuckHeuristic:
 
     def take_random(self):
         """True if this step's action must be random (call once per step, before acting)."""
-        if self.count < self.fails:
-            return False
         if self.count > self.fails + self.rand_actions:
             self.count = 0
-        return True
+            return True
+        return self.count >= self.fails
 
     def update(self, xy_error):
         """Record the step's xy error (m)."""
