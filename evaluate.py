@@ -172,12 +172,12 @@ class EvalSettings:
     dr: bool = arg(False, "domain-randomised simulation (stand-in for the real robot)")
     stuck: bool = arg(False, "real-robot stuck heuristic: 7 random actions after 50 steps > 4 cm off in xy")
     agent_steps: int = arg(RRC_AGENT_STEPS, "actions per episode (default 2400 = 120,000 simulator steps; "
-                                              "fewer truncates)")
+                                            "fewer truncates)")
     workers: int = arg(0, "parallel episodes (default 0: the available cores)")
     goal_duration: int | None = arg(None, "simulator steps per goal instead of the RRC 2021 schedule (the "
-                                            "reference Pro test script used 5000)")
+                                          "reference Pro test script used 5000)")
     physics: str = arg("official", "collision geometry: official (default; the paper's protocol) or fast "
-                                     "(train.py --physics fast; labelled as not comparable)")
+                                   "(train.py --physics fast; labelled as not comparable)")
 
 
 CHOICES = {"task": env.TASKS, "physics": env.PHYSICS_CHOICES}
