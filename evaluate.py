@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import json
 import math
 import multiprocessing as mp
@@ -56,7 +55,6 @@ ROOT = Path(__file__).resolve().parent
 PRETRAINED = ROOT / "pretrained" / "position.pt"
 RRC_AGENT_STEPS = env.RRC_EPISODE_LENGTH // env.STEP_SIZE  # 2400 actions: one RRC 2021 episode
 QUICK_EPISODES, QUICK_AGENT_STEPS = 2, 400  # --quick: 2 trajectories of 400 actions
-PROGRESS_CHUNK = 20  # agent steps (1 s of robot time) between progress-bar updates
 
 
 # == The RRC 2021 protocol: one episode ======================================================
@@ -66,14 +64,14 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
 
     Returns dict(score = sum of info["rrc_score"], steps, random_steps[, for pro: rrc2020_score and
     pos_dev_m, ori_dev_rad, ori_dev_deg, the Table 4 means over all simulator steps][, frames if
-    render_steps]). ``on_steps(k)`` is told every PROGRESS_CHUNK agent steps (progress bars).
+    render_steps]). ``on_steps(1)`` is called after every agent step (progress bars).
     """
     e = env.make(task, mode="rrc", domain_randomization=dr, physics=physics, **(env_kwargs or {}))
     rng = np.random.default_rng([seed, 7])
     heuristic = StuckHeuristic() if stuck else None
     obs, _ = e.reset(seed=seed, options={"trajectory": trajectory})
     totals = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
-    frames, random_steps, steps, reported = [], 0, 0, 0
+    frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
         if k < render_steps and k % render_every == 0:
             frames.append(e.render())
@@ -88,10 +86,8 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
             totals[key] += float(info.get(key, 0.0))
         if heuristic is not None:
             heuristic.update(info["xy_error"])
-        last = terminated or truncated or steps == agent_steps
-        if on_steps is not None and (steps % PROGRESS_CHUNK == 0 or last):
-            on_steps(steps - reported)
-            reported = steps
+        if on_steps is not None:
+            on_steps(1)
         if terminated or truncated:
             break
     n = e.unwrapped.settings.step_size * steps  # simulator steps
@@ -136,9 +132,7 @@ def checkpoint_task(path, task=None, goal_only=False):
     ddpg.load_checkpoint refuses (UsageError) a bad file or one of another task; ``goal_only`` allows
     a position checkpoint on the Pro task (it then sees only the goal's xyz: Table 4's TEACHER).
     """
-    accepted = task or ("position", "pro")
-    if goal_only and task == "pro":
-        accepted = ("pro", "position")
+    accepted = ("pro", "position") if goal_only and task == "pro" else task or ("position", "pro")
     ckpt = ddpg.load_checkpoint(path, task=accepted)  # refuses a bad file before any episode
     return task or ckpt["task"]
 
@@ -255,10 +249,10 @@ def describe(spec):
 def print_evaluation(results, task, spec, s, quick=False):
     where = "DOMAIN-RANDOMISED SIMULATION (stand-in for the real robot)" if s.dr else "simulation"
     physics = "FAST PHYSICS (not the official simulator)" if s.physics == "fast" else "official physics"
-    full = s.agent_steps == RRC_AGENT_STEPS
+    full, n = s.agent_steps == RRC_AGENT_STEPS, s.agent_steps * env.STEP_SIZE
     print(f"RRC 2021 evaluation of {describe(spec)}: task {task}, {where}, {physics}, {len(results)} "
-          f"trajector{'y' if len(results) == 1 else 'ies'} (seed {s.seed}), {s.agent_steps * 50} simulator "
-          f"steps each{'' if full else ' (TRUNCATED)'}{', stuck heuristic on' if s.stuck else ''}")
+          f"trajector{'y' if len(results) == 1 else 'ies'} (seed {s.seed}), {n} simulator steps each"
+          f"{'' if full else ' (TRUNCATED)'}{', stuck heuristic on' if s.stuck else ''}")
     summ = summarize(results, task)
     print(f"score (sum of -cost over all steps): {summ['score'][0]:,.0f} +- {summ['score'][1]:,.0f} "
           "(mean +- SD)\nper episode: " + ", ".join(f"{r['score']:,.0f}" for r in results))
@@ -310,7 +304,7 @@ def cmd_evaluate(args):
     if args.json:  # everything needed to replay: each episode's goal trajectory (t, goal), score, deviations
         doc = {"policy": describe(spec), "task": task, "seed": s.seed, "physics": s.physics,
                "simulation": "domain-randomised" if s.dr else "standard", "stuck_heuristic": s.stuck,
-               "simulator_steps_per_episode": s.agent_steps * 50,
+               "simulator_steps_per_episode": s.agent_steps * env.STEP_SIZE,
                "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
                "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -326,37 +320,9 @@ def cmd_evaluate(args):
 
 
 # == The paper's numbers and the runs behind each row of its tables and figures ==============
-# Copied from paper.tex; the only place they live. Scores are RRC 2021 episode scores; Table 1 is
-# over 10 episodes, everything else over 15. The Appendix "Raw data" tables (per goal trajectory and
-# their printed Avg row) are the data file paper_raw_data.csv: the Sim columns of Scratch(DR)
-# "DR-<seed>", Scratch(NDR) "NDR-<seed>", Scratch(NDR) + Tune(DR) "Tune-<seed>", and Pos (m) / Ori
-# (rad) of the Table 4 methods "AC-", "A-", "C-", "S-", "T-pos|ori" (robot columns not reproduced).
-def _read_raw_data():
-    with open(ROOT / "paper_raw_data.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: [float(r[k]) for r in rows] for k in rows[0] if k != "trajectory"}
-
-
-PAPER = {
-    "table1": {  # Table 1 "scores": mean, SD
-        "Simulation": {"Pushing": (-20399, 3799), "Cradling": (-6349, 1039), "Pinching": (-6198, 1840)},
-        "Real robot": {"Pushing": (-22137, 3671), "Cradling": (-14207, 2160), "Pinching": (-11489, 3790)}},
-    "table2": {  # Table 2 "real and sim eval different seeds"
-        0: {"Robch1": -12175, "Robch5": -11300, "Robch6": -9913, "Sim": -5447, "Avg": -11129},
-        123: {"Robch1": -9308, "Robch5": -8926, "Robch6": -10017, "Sim": -6376, "Avg": -9417},
-        200: {"Robch1": -16266, "Robch5": -13120, "Robch6": -15750, "Sim": -7277, "Avg": -15045},
-        "average": {"Real robots": (-11864, 3181), "Sim": (-6367, 920)}},
-    "table3": {  # Table 3 "dr-vs-ndr": (simulation, real robot) of Scratch(DR), Scratch(NDR), + Tune(DR)
-        0: ((-8808, -16685), (-5447, -11129), (-5825, -8922)),
-        123: ((-9873, -15726), (-6376, -9417), (-6253, -7030)),
-        200: ((-11779, -15398), (-7277, -15045), (-6147, -8535)),
-        "average": (((-9913, 1866), (-15936, 749)), ((-6367, 920), (-11864, 3181)),
-                    ((-6075, 250), (-8162, 1132)))},
-    "table4": {  # Table 4 "average deviation": (position m, orientation deg)
-        "ACTOR-CRITIC": (0.023, 75.8), "ACTOR": (0.066, 98.6), "COLLECT": (0.031, 84.9),
-        "SCRATCH": (0.134, 142.2), "TEACHER": (0.024, 126.2)},
-    "raw": _read_raw_data(),  # {column of paper_raw_data.csv: [trajectory 1, ..., 15, Avg]}
-}
+# The paper's numbers live once, in paper_data.json (copied from paper.tex; its "about" entry says what
+# each table holds and in which units). Seeds are its keys as strings: "0", "123", "200".
+PAPER = json.loads((ROOT / "paper_data.json").read_text())
 SEEDS = (0, 123, 200)
 KT_SEED = 123  # train.py's default seed (the reference code's default)
 TABLE3_TYPES = {"Scratch(DR)": "dr-scratch", "Scratch(NDR)": "position", "Scratch(NDR) + Tune(DR)": "dr-tune"}
@@ -552,7 +518,7 @@ def table2(t: Tables):
     lines = [f"Table 2: mean score over 15 trajectories (paper) | {t.scale(15)} (ours, simulation only).",
              _row("Seed", robots + ("Sim (ours)",), 8, 12)]
     ours = [_mean(t.episodes("position", seed)) for seed in SEEDS]
-    lines += [_row(s, [f"{p[s][r]:,}" for r in robots] + [_f(o)], 8, 12) for s, o in zip(SEEDS, ours)]
+    lines += [_row(s, [f"{p[str(s)][r]:,}" for r in robots] + [_f(o)], 8, 12) for s, o in zip(SEEDS, ours)]
     (rm, rs), (sm, ss) = p["average"]["Real robots"], p["average"]["Sim"]
     lines += [f"Average over seeds: real robots {rm:,} +- {rs:,} and Sim {sm:,} +- {ss:,} (paper); Sim "
               f"{_ms(ours)} (ours: mean +- SD, ddof=1, of the three seed means)."]
@@ -570,7 +536,7 @@ def table3(t: Tables):
         for i, (typ, preset) in enumerate(TABLE3_TYPES.items()):
             for dr, column in enumerate(ours[typ]):
                 column.append(_mean(t.episodes(preset, seed, dr=bool(dr))))
-            cells = [f"{v:,}" for v in p[seed][i]] + [_f(column[-1]) for column in ours[typ]]
+            cells = [f"{v:,}" for v in p[str(seed)][i]] + [_f(column[-1]) for column in ours[typ]]
             lines.append(_row(str(seed) if i == 0 else "", [], 8, 0) + _row(typ, cells, 25, 17))
     for i, typ in enumerate(TABLE3_TYPES):
         cells = [f"{m:,} +- {sd:,}" for m, sd in p["average"][i]] + [_ms(column) for column in ours[typ]]

@@ -146,6 +146,8 @@ evaluate.py
   tables and figures beside the paper's; commands for missing runs; --curve
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
        test_evaluate_learning_curve_panels_from_progress
+  the paper's numbers (paper_data.json) agree across its tables (each Avg row is its column's mean)
+    -> test_evaluate_paper_numbers_agree_across_tables
   a bad checkpoint or one of the other task exits 2 in one sentence; --position-goal-only
     -> test_evaluate_bad_checkpoint_exits_2_with_one_sentence
   python evaluate.py with no argument evaluates the shipped policy and writes a video
@@ -2211,7 +2213,7 @@ def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
     seen, progress = [], []
     evaluate.run_episode(lambda obs: seen.append(obs["desired_goal"].copy()) or np.zeros(9, np.float32),
                          traj, "position", agent_steps=602, on_steps=progress.append)
-    assert sum(progress) == 602 and max(progress) == evaluate.PROGRESS_CHUNK  # the bar moves in small chunks
+    assert progress == [1] * 602  # the bar moves after every agent step
     seen = np.array(seen)  # seen[k] = goal for the action at t = 50 k
     assert np.all(seen[:600] == traj[0][1]) and np.all(seen[600:] == traj[1][1])
 
@@ -2249,6 +2251,27 @@ def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():
         h.update(0.05)
     h.update(0.03)  # within 4 cm: the count restarts
     assert not h.take_random()
+
+
+def test_evaluate_paper_numbers_agree_across_tables():
+    """paper_data.json is copied by hand from paper.tex; the paper states several numbers twice, so a
+    typo shows as a disagreement: each raw column's printed Avg is the mean of its 15 trajectories, the
+    Avg rows are Table 3's simulation column and Table 4's entries (the paper rounds: 0.001 m, 0.5 deg),
+    and Table 2's Sim column is Table 3's Scratch(NDR) simulation column."""
+    paper = evaluate.PAPER
+    for column, values in paper["raw"].items():
+        assert len(values) == 16, column
+        rounding = 1e-4 if column.endswith(("-pos", "-ori")) else 0.6  # deviations 4 decimals, scores whole
+        assert np.mean(values[:15]) == pytest.approx(values[15], abs=rounding), column
+    for seed in map(str, evaluate.SEEDS):
+        sim = [typ[0] for typ in paper["table3"][seed]]
+        assert sim == pytest.approx([paper["raw"][f"{k}-{seed}"][15] for k in ("DR", "NDR", "Tune")], abs=1)
+        assert paper["table2"][seed]["Sim"] == sim[1]
+    for (pos, deg), k in zip(paper["table4"].values(), ("AC", "A", "C", "S", "T")):
+        assert pos == pytest.approx(paper["raw"][k + "-pos"][15], abs=1e-3)
+        assert deg == pytest.approx(math.degrees(paper["raw"][k + "-ori"][15]), abs=0.5)
+    assert np.mean([paper["table2"][seed]["Sim"] for seed in map(str, evaluate.SEEDS)]) == pytest.approx(
+        paper["table2"]["average"]["Sim"][0], abs=1)
 
 
 def _evaluate_write_ckpt(path, task):
