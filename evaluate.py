@@ -132,7 +132,7 @@ def checkpoint_task(path, task=None, goal_only=False):
     ddpg.load_checkpoint refuses (UsageError) a bad file or one of another task; ``goal_only`` allows
     a position checkpoint on the Pro task (it then sees only the goal's xyz: Table 4's TEACHER).
     """
-    accepted = ("pro", "position") if goal_only and task == "pro" else task or ("position", "pro")
+    accepted = ("pro", "position") if goal_only and task == "pro" else (task or ("position", "pro"))
     ckpt = ddpg.load_checkpoint(path, task=accepted)  # refuses a bad file before any episode
     return task or ckpt["task"]
 
