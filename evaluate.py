@@ -373,10 +373,6 @@ class Tables:
         """train.py's default run folder: runs/<preset>[-quick]-s<seed>."""
         return self.runs_dir / f"{preset}{'-quick' if self.quick else ''}-s{seed}"
 
-    def default_teacher(self):
-        """The KT teacher: the shipped position policy if present, else runs/position[-quick]-s123."""
-        return PRETRAINED if PRETRAINED.is_file() else self.folder("position", KT_SEED) / "checkpoint.pt"
-
     def train_command(self, preset, seed):
         """The train.py command that produces (or continues) the run folder(preset, seed)."""
         folder = self.folder(preset, seed)
@@ -386,7 +382,8 @@ class Tables:
                "--name", folder.name] + (["--quick"] if self.quick else [])
         if preset == "dr-tune":
             cmd += ["--init-from", str(self.folder("position", seed) / "checkpoint.pt")]
-        return cmd + (["--teacher", rel(self.default_teacher())] if preset in KT_PRESETS else [])
+        teacher = PRETRAINED if PRETRAINED.is_file() else self.folder("position", KT_SEED) / "checkpoint.pt"
+        return cmd + (["--teacher", rel(teacher)] if preset in KT_PRESETS else [])
 
     def need(self, preset, seed, file):
         """folder(preset, seed)/file, trained first with --train; None (and listed) if missing. Runs
@@ -437,14 +434,14 @@ class Tables:
         return None if path is None else self.run(("checkpoint", str(path), False), task, dr, n)
 
     def teacher(self):
-        """The teacher the KT runs used (their config.json 'teacher'), else the default teacher."""
+        """The KT teacher: the one the KT runs used (their config.json 'teacher'), else the shipped
+        position policy, else runs/position[-quick]-s123 (None and listed if missing)."""
         for preset in KT_PRESETS:
             cfg = self.folder(preset, KT_SEED) / "config.json"
             path = json.loads(cfg.read_text()).get("teacher") if cfg.is_file() else None
             if path and Path(path).is_file():
                 return Path(path)
-        path = self.default_teacher()
-        return path if path.is_file() else self.need("position", KT_SEED, "checkpoint.pt")
+        return PRETRAINED if PRETRAINED.is_file() else self.need("position", KT_SEED, "checkpoint.pt")
 
     def kt_results(self):
         """{Table 4 method: Pro episodes or None}; TEACHER = the position teacher fed the goal's xyz."""

@@ -146,6 +146,8 @@ evaluate.py
   tables and figures beside the paper's; commands for missing runs; --curve
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
        test_evaluate_learning_curve_panels_from_progress
+  the KT teacher: the one the KT runs used, else the shipped policy, else runs/position-s123
+    -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
   the paper's numbers (paper_data.json) agree across its tables (each Avg row is its column's mean)
     -> test_evaluate_paper_numbers_agree_across_tables
   a bad checkpoint or one of the other task exits 2 in one sentence; --position-goal-only
@@ -2379,6 +2381,25 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
                      "0.0300/3.0000", "0.1654/2.5957", "0.0400/4.0000", "0.0215/2.0159", "0.0241/2.2000"]
     assert any("--preset dr-scratch --seed 0" in x for x in raw)
+
+
+def test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run(tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    t = evaluate.Tables(runs, progress=False)
+    assert t.teacher() == evaluate.PRETRAINED  # no KT run yet: the shipped policy teaches
+    assert t.train_command("pro-actor", 123)[-2:] == ["--teacher", evaluate.rel(evaluate.PRETRAINED)]
+    monkeypatch.setattr(evaluate, "PRETRAINED", tmp_path / "absent.pt")
+    t = evaluate.Tables(runs, progress=False)
+    assert t.teacher() is None and t.missing == [f"python train.py --preset position --seed 123 --run-dir "
+                                                 f"{runs} --name position-s123"]
+    assert t.train_command("pro-collect", 123)[-1] == str(runs / "position-s123" / "checkpoint.pt")
+    gone = str(tmp_path / "gone.pt")
+    _evaluate_fake_run(runs, "pro-actor-s123", [-1.0], task="pro", config={"teacher": gone})
+    assert t.teacher() is None  # a teacher file that no longer exists is not used
+    _evaluate_fake_run(runs, "mine", [-1.0])
+    mine = {"teacher": str(runs / "mine" / "checkpoint.pt")}
+    (runs / "pro-actor-s123" / "config.json").write_text(json.dumps(mine))
+    assert t.teacher() == runs / "mine" / "checkpoint.pt"
 
 
 def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
