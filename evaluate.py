@@ -320,8 +320,8 @@ def cmd_evaluate(args):
 
 
 # == The paper's numbers and the runs behind each row of its tables and figures ==============
-# The paper's numbers live once, in paper_data.json (copied from paper.tex; its "about" entry says what
-# each table holds and in which units). Seeds are its keys as strings: "0", "123", "200".
+# The paper's numbers live once, in paper_data.json (copied from the paper's tables; its "about"
+# entry says what each table holds and in which units). Seeds are its keys as strings: "0", "123", "200".
 PAPER = json.loads((ROOT / "paper_data.json").read_text())
 SEEDS = (0, 123, 200)
 KT_SEED = 123  # train.py's default seed (the reference code's default)

@@ -2256,7 +2256,7 @@ def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():
 
 
 def test_evaluate_paper_numbers_agree_across_tables():
-    """paper_data.json is copied by hand from paper.tex; the paper states several numbers twice, so a
+    """paper_data.json is copied by hand from the paper; the paper states several numbers twice, so a
     typo shows as a disagreement: each raw column's printed Avg is the mean of its 15 trajectories, the
     Avg rows are Table 3's simulation column and Table 4's entries (the paper rounds: 0.001 m, 0.5 deg),
     and Table 2's Sim column is Table 3's Scratch(NDR) simulation column, with its average their mean."""
