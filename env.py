@@ -181,6 +181,7 @@ OBS_DIM = 41  # q, dq, torque (9 each), cube pose (7), its last change (7): auth
 
 # training start and domain randomization (authors' code)
 START_XY_SD, START_XY_MAX = 0.1, 0.1  # cube xy ~ clip(N(0, 0.1), +-0.1) m; yaw = 2 atan(N(0, 1))
+LIFT_HEIGHT = 0.055  # m: a cube centre above this (2.25 cm off the floor) counts as lifted (info['lifted'])
 DR_CUBE_SCALE = (0.95, 1.025)  # cube width factor, per episode
 DR_PARAM_SCALE = (0.9, 1.1)  # factor on link masses and FINGER_DYNAMICS, per episode
 DR_LINK_MASSES = np.array([0.26, 0.25, 0.021])  # kg: upper, middle, lower link before the factor
@@ -227,6 +228,9 @@ class EnvSettings:
     """3-D distance in m for success and for the 'sparse' reward."""
     noisy_reset: bool = True
     """Training start: cube xy ~ clip(N(0, 0.1), +-0.1), yaw = 2 atan(N(0, 1)) (authors' code)."""
+    start_yaw_walk: bool = False
+    """Noisy start yaw as the authors' code draws it: z_k = z_(k-1) + N(0, 1) over this env's resets
+    (z_0 = 0), yaw = 2 atan(z_k); it drifts towards +-180 deg, i.e. axis-aligned (README deviations)."""
     reset_mode: str = "inplace"
     """'inplace' (reset body states, 0.1 ms) or 'exact' (resetSimulation + rebuild, ~75 ms)."""
     domain_randomization: bool = False
@@ -286,17 +290,28 @@ def goal_reward(achieved_goal, desired_goal, settings):
     g = np.asarray(desired_goal, dtype=np.float64)
     d = ag[..., :3] - g[..., :3]
     if s.reward in ("paper", "xyz_z"):
-        r_xy = -(np.linalg.norm(d[..., :2], axis=-1) > s.xy_threshold).astype(np.float64)
-        dz = g[..., 2] - ag[..., 2]
-        r_z = np.where(dz > 0, -s.z_scale * np.abs(dz), -(s.z_scale / 2) * np.abs(dz))
-        r = r_xy + r_z
+        r = position_reward(ag, g, s)
     elif s.reward == "sparse":
         r = -(np.linalg.norm(d, axis=-1) > s.success_threshold).astype(np.float64)
     else:
         r = -np.linalg.norm(d, axis=-1)
     if s.task == "pro":
-        r = r - (quat_angle(g[..., 3:7], ag[..., 3:7]) > s.ori_threshold)
+        r = r + orientation_reward(ag, g, s)
     return r
+
+
+def position_reward(ag, g, s):
+    """The paper's position terms r_xy (Eq. 3) + r_z (Eq. 4):
+    r_xy = -[||ag_xy - g_xy|| > xy_threshold], r_z = -a|dz| if dz = g_z - ag_z > 0 else -(a/2)|dz|."""
+    r_xy = -(np.linalg.norm(ag[..., :2] - g[..., :2], axis=-1) > s.xy_threshold).astype(np.float64)
+    dz = g[..., 2] - ag[..., 2]
+    r_z = np.where(dz > 0, -s.z_scale * np.abs(dz), -(s.z_scale / 2) * np.abs(dz))
+    return r_xy + r_z
+
+
+def orientation_reward(ag, g, s):
+    """r_ori (Eq. 5) = -[angle(q_goal^-1 q) > ori_threshold], goals xyz + quaternion xyzw."""
+    return -(quat_angle(g[..., 3:7], ag[..., 3:7]) > s.ori_threshold).astype(np.float64)
 
 
 def reward_bounds(settings):
@@ -431,6 +446,7 @@ class CubeTrajectoryEnv(gym.Env):
         self._t = -1
         self._step_count = 0
         self._cube_scale = 1.0
+        self.start_yaw_z = 0.0  # z_k of the start-yaw random walk (start_yaw_walk)
         self.trajectory = None
 
     # ------------------------------------------------------------------------------- gym methods
@@ -474,8 +490,9 @@ class CubeTrajectoryEnv(gym.Env):
         The reward and the info errors compare the achieved goal after the action with the goal the
         action was chosen for. info: rrc_score (pro also rrc2020_score, pos_dev, ori_dev) summed over
         the substeps, is_success, pos_error / pos_success, xy_error / xy_success (what r_xy rewards),
-        ori_success (pro also ori_error), time_index. Episodes never terminate; they are truncated
-        after max_steps.
+        ori_success (pro also ori_error), lifted (cube centre above LIFT_HEIGHT), r_pos (r_xy + r_z, Eq. 3-4,
+        whatever the training reward; pro also r_ori, Eq. 5), time_index. Episodes never terminate; they
+        are truncated after max_steps.
         """
         a = self._checked_action(action)
         s = self.settings
@@ -575,7 +592,8 @@ class CubeTrajectoryEnv(gym.Env):
 
     def _start_pose(self, cube_pose):
         """Cube start (position, quaternion): the given one, the official RRC start, or the noisy
-        training start of the authors' code (xy ~ clip(N(0, 0.1), +-0.1), yaw = 2 atan(N(0, 1)))."""
+        training start of the authors' code (xy ~ clip(N(0, 0.1), +-0.1), yaw = 2 atan(N(0, 1)), or
+        with start_yaw_walk yaw = 2 atan(z_k), z_k = z_(k-1) + N(0, 1))."""
         s, rng = self.settings, self.np_random
         if cube_pose is not None:
             return tuple(tuple(float(v) for v in x) for x in cube_pose)
@@ -584,7 +602,11 @@ class CubeTrajectoryEnv(gym.Env):
                 return (0.0, 0.0, CUBE_WIDTH * self._cube_scale / 2), (0.0, 0.0, 0.0, 1.0)
             return RRC_INITIAL_CUBE_POSITION, (0.0, 0.0, 0.0, 1.0)
         x, y = np.clip(rng.normal(0, START_XY_SD, 2), -START_XY_MAX, START_XY_MAX)
-        yaw = 2 * math.atan(rng.normal())
+        if s.start_yaw_walk:
+            self.start_yaw_z += rng.normal()
+            yaw = 2 * math.atan(self.start_yaw_z)
+        else:
+            yaw = 2 * math.atan(rng.normal())
         quat = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
         return (float(x), float(y), CUBE_WIDTH * self._cube_scale / 2), quat
 
@@ -654,9 +676,10 @@ class CubeTrajectoryEnv(gym.Env):
         ori_err = float(quat_angle(goal[3:] if self.goal_dim == 7 else IDENTITY_QUAT, self._held[3:]))
         pos_ok, ori_ok = pos_err <= s.success_threshold, ori_err <= s.ori_threshold
         info = {"is_success": float(pos_ok and (ori_ok or self.goal_dim == 3)), "pos_error": pos_err,
-                "xy_error": xy_err, "xy_success": float(xy_err <= s.xy_threshold)}  # what r_xy rewards
+                "xy_error": xy_err, "xy_success": float(xy_err <= s.xy_threshold),  # what r_xy rewards
+                "lifted": float(ag[2] > LIFT_HEIGHT), "r_pos": float(position_reward(ag, goal, s))}
         if self.goal_dim == 7:
-            info["ori_error"] = ori_err
+            info.update(ori_error=ori_err, r_ori=float(orientation_reward(ag, goal, s)))
         info.update(pos_success=float(pos_ok), ori_success=float(ori_ok))
         return info
 

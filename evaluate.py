@@ -44,12 +44,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 import ddpg
 import env  # quiet: env.py imports pybullet without its banner
 from ddpg import UsageError
-from train import arg  # a settings field with its --help text, as train.py's Config
+from train import arg, progress_bar  # a settings field with its --help text, as train.py's Config
 
 ROOT = Path(__file__).resolve().parent
 PRETRAINED = ROOT / "pretrained" / "position.pt"
@@ -99,6 +98,37 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     if render_steps:
         out["frames"] = frames
     return out
+
+
+TRAIN_KEYS = ("success", "xy_success", "xy_error", "pos_error", "lifted_any", "lifted_last")
+"""--protocol train: what one training-type test episode reports (the Figure 2 measure, plus lifting)."""
+TRAIN_STARTS = ("train", "rrc")  # --start: the noisy training start, or the RRC start (centre, yaw 0)
+
+
+def run_train_episode(policy, task, *, seed=0, physics="official", start="train", on_steps=None):
+    """One training-type test episode (train.py's test episodes): 90 agent steps, a new goal every 30,
+    the deterministic ``policy``; the cube starts as in training (``start="train"``: xy ~ clip(N(0,
+    0.1), +-0.1), yaw = 2 atan(N(0, 1))) or at the RRC start (``"rrc"``: centre, yaw 0).
+
+    Returns success / xy_success (3-D and xy success at the last step, as Figure 2), xy_error /
+    pos_error (means over the steps), lifted_any / lifted_last (info['lifted']: the cube centre above
+    env.LIFT_HEIGHT at some step / at the last step) and score (summed RRC cost, Eq. 1).
+    """
+    e = env.make(task, physics=physics, noisy_reset=start == "train")
+    obs, _ = e.reset(seed=seed)
+    score, xy, pos, lifted = 0.0, [], [], []
+    for _ in range(e.unwrapped.max_steps):
+        obs, _, _, truncated, info = e.step(np.asarray(policy(obs), dtype=np.float32))
+        score += info["rrc_score"]
+        xy.append(info["xy_error"])
+        pos.append(info["pos_error"])
+        lifted.append(info["lifted"])
+        if on_steps is not None:
+            on_steps(1)
+    e.close()
+    return {"success": info["is_success"], "xy_success": info["xy_success"], "xy_error": float(np.mean(xy)),
+            "pos_error": float(np.mean(pos)), "lifted_any": max(lifted), "lifted_last": lifted[-1],
+            "score": score, "steps": len(xy)}
 
 
 class StuckHeuristic:
@@ -172,9 +202,14 @@ class EvalSettings:
                                           "reference Pro test script used 5000)")
     physics: str = arg("official", "collision geometry: official (default; the paper's protocol) or fast "
                                    "(train.py --physics fast; labelled as not comparable)")
+    protocol: str = arg("rrc", "rrc (default: RRC 2021 episodes of 120,000 steps) or train (train.py's "
+                               "90-step test episodes, a new goal every 30: success, xy success, lifting)")
+    start: str = arg("train", "--protocol train: cube start 'train' (training's noisy start) or 'rrc' "
+                              "(centre, yaw 0)")
 
 
-CHOICES = {"task": env.TASKS, "physics": env.PHYSICS_CHOICES}
+CHOICES = {"task": env.TASKS, "physics": env.PHYSICS_CHOICES, "protocol": ("rrc", "train"),
+           "start": TRAIN_STARTS}
 
 
 _STEPS_DONE = None  # the multiprocessing.Value of agent steps done, shared with forked workers (bar)
@@ -190,6 +225,8 @@ def _episode_job(i, spec, task, s, trajectory, render_steps, on_steps=_count_ste
     torch.set_num_threads(1)
     policy = make_policy(spec, np.random.default_rng([s.seed, i, 3]))
     seed = int(np.random.SeedSequence([s.seed, i]).generate_state(1)[0])
+    if s.protocol == "train":
+        return run_train_episode(policy, task, seed=seed, physics=s.physics, start=s.start, on_steps=on_steps)
     return run_episode(policy, trajectory, task, dr=s.dr, stuck=s.stuck, seed=seed, agent_steps=s.agent_steps,
                        physics=s.physics, render_steps=render_steps, on_steps=on_steps)
 
@@ -197,10 +234,13 @@ def _episode_job(i, spec, task, s, trajectory, render_steps, on_steps=_count_ste
 def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="steps"):
     """Evaluate a policy spec on s.episodes seeded trajectories, in parallel; returns a list of
     episode dicts (in trajectory order) with the trajectory added. The bar counts agent steps."""
-    trajs = trajectories_for(task, s.episodes, s.seed, s.goal_duration)
+    if s.protocol == "train":  # episodes seeded (s.seed, i): goals and starts drawn by the env
+        trajs = [None] * s.episodes
+    else:
+        trajs = trajectories_for(task, s.episodes, s.seed, s.goal_duration)
     jobs = [(i, spec, task, s, traj, render_steps if i == 0 else 0) for i, traj in enumerate(trajs)]
     workers = max(1, min(s.workers or len(os.sched_getaffinity(0)), len(jobs)))  # 0: the cores we may use
-    bar = tqdm(total=len(jobs) * s.agent_steps, desc=desc, unit="step", disable=not progress, file=sys.stderr)
+    bar = progress_bar(len(jobs) * s.agent_steps, desc, "step", file=sys.stderr, disable=not progress)
     if workers == 1:
         results = [_episode_job(*job, on_steps=bar.update) for job in jobs]
     else:
@@ -216,6 +256,8 @@ def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="s
     bar.update(bar.total - bar.n)
     bar.close()
     for r, traj in zip(results, trajs):
+        if traj is None:
+            continue
         r["trajectory"] = [[int(t), [float(x) for x in np.asarray(g).ravel()]] for t, g in traj]
     return results
 
@@ -298,6 +340,8 @@ def cmd_evaluate(args):
         spec = ("checkpoint", args.ckpt, args.position_goal_only)
     else:
         task, spec = s.task or "position", (args.policy,)
+    if s.protocol == "train":
+        return evaluate_train_protocol(spec, task, s, args)
     frames = min(s.agent_steps, args.video_seconds * env.CubeTrajectoryEnv.metadata["render_fps"])
     results = evaluate(spec, task, s, render_steps=frames if video else 0)
     print_evaluation(results, task, spec, s, quick=args.quick)
@@ -317,6 +361,38 @@ def cmd_evaluate(args):
         imageio.mimsave(video, results[0]["frames"], **({"duration": 100, "loop": 0}
                                                         if video.lower().endswith(".gif") else {"fps": 10}))
         print(f"wrote {video} ({len(results[0]['frames'])} frames of episode 1, goal marker shown)")
+
+
+def evaluate_train_protocol(spec, task, s, args):
+    """--protocol train: N training-type test episodes; print each TRAIN_KEYS mean +- SE, write --json."""
+    if s.dr or s.stuck or s.goal_duration is not None or args.video or args.quick:
+        raise UsageError("--protocol train runs plain 90-step training episodes; drop --dr, --stuck, "
+                         "--goal-duration, --video and --quick.")
+    s.agent_steps = env.EnvSettings.episode_steps  # for the progress bar
+    results = evaluate(spec, task, s)
+    summary = {}
+    for k in TRAIN_KEYS:
+        x = np.array([r[k] for r in results], dtype=float)
+        summary[k] = {"mean": float(x.mean()), "se": float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1
+                      else 0.0}
+    physics = "FAST PHYSICS (not the official simulator)" if s.physics == "fast" else "official physics"
+    start = "training start (noisy xy and yaw)" if s.start == "train" else "RRC start (centre, yaw 0)"
+    print(f"Training-type test episodes of {describe(spec)}: task {task}, {physics}, {start}, "
+          f"{len(results)} episodes of {s.agent_steps} steps (seed {s.seed}); mean +- SE")
+    lift = f"cube centre above {env.LIFT_HEIGHT * 100:.1f} cm"
+    for k, label, unit in (("success", "3-D success at the last step", ""),
+                           ("xy_success", "xy success at the last step", ""),
+                           ("xy_error", "xy error (mean over steps)", " m"),
+                           ("pos_error", "3-D error (mean over steps)", " m"),
+                           ("lifted_any", f"{lift} at some step", ""),
+                           ("lifted_last", f"{lift} at the last step", "")):
+        print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{unit}")
+    if args.json:
+        doc = {"policy": describe(spec), "task": task, "protocol": "train", "start": s.start, "seed": s.seed,
+               "physics": s.physics, "episodes": results, **summary}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(doc, indent=1))
+        print(f"wrote {args.json}")
 
 
 # == The paper's numbers and the runs behind each row of its tables and figures ==============
@@ -347,9 +423,12 @@ FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers)
     "kt": ("figure_kt", "Figure 'KT learning curves': test rewards vs env steps (Pro task).",
            ("SCRATCH fails on every component; ACTOR-CRITIC best (reaches positions from the start), "
             "COLLECT second, ACTOR worst of the KT modes"),
-           [("(a) position: test RRC score per 90-step episode", "test_score", "test_score", "{:,.1f}"),
-            ("(b) orientation: mean orientation error (rad)", "rad", "ori_error", "{:,.1f}"),
-            ("(c) pose: success rate (position and orientation)", "success rate", "success", "{:,.1f}")],
+           [("(a) position reward r_xy + r_z per test episode", "reward (sum over 90 steps)", "reward_pos",
+             "{:,.1f}"),
+            ("(b) orientation reward r_ori per test episode", "reward (sum over 90 steps)", "reward_ori",
+             "{:,.1f}"),
+            ("(c) pose reward r_xy + r_z + r_ori per test episode", "reward (sum over 90 steps)",
+             "reward_pose", "{:,.1f}")],
            TABLE4_METHODS, (KT_SEED,)),
 }
 
@@ -642,9 +721,54 @@ def figure(t: Tables, which, out_dir="figures"):
         lines += [f" {title}:"] if len(panel_specs) > 1 else []
         lines += [f"  {label:<48} final {fmt.format(y[-1])} at {x[-1]:,.0f}"
                   for label, (x, y, _) in curves.items()]
+    if which == "kt":
+        lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items() if paths})
     path = Path(out_dir) / f"{name}{'-quick' if t.quick else ''}.png"
     _plot(panels, path, "environment steps")
     return t.footer(lines + [f"wrote {path}"])
+
+
+KT_WINDOW = 10  # epochs: the paper's KT claims are judged on the first and the last 10 epochs
+
+
+def kt_verdicts(cols):
+    """The paper's four KT claims, each 'holds' / 'does not hold' with the numbers it was judged on:
+    means over the first / last KT_WINDOW epochs of the test episodes' xy success and rewards
+    (reward_pos = r_xy + r_z, reward_ori = r_ori, reward_pose = both, per 90-step episode)."""
+    missing = [m for m in TABLE4_METHODS if m not in cols]
+    if missing:
+        return [" Verdicts on the paper's claims: need all four runs (missing: " + ", ".join(missing) + ")."]
+
+    def m(method, column, part):
+        y = _column(cols[method], column, method)
+        return float(np.nanmean(y[:KT_WINDOW] if part == "first" else y[-KT_WINDOW:]))
+
+    def claim(text, ok, numbers):
+        return f"  {'holds' if ok else 'does not hold':13s} {text}: {numbers}"
+
+    last = {k: m(k, "reward_pose", "last") for k in TABLE4_METHODS}
+    first_pos = {k: m(k, "reward_pos", "first") for k in TABLE4_METHODS}
+    first_xy = {k: m(k, "xy_success", "first") for k in TABLE4_METHODS}
+    last_ori = {k: m(k, "reward_ori", "last") for k in TABLE4_METHODS}
+    pose = ", ".join(f"{k} {v:,.1f}" for k, v in last.items())
+    scratch_xy = m("SCRATCH", "xy_success", "last")
+    return [f" Verdicts on the paper's claims (means over the first / last {KT_WINDOW} epochs):",
+            claim("SCRATCH completely fails (lowest last pose reward, last xy success < 0.05)",
+                  min(last, key=last.get) == "SCRATCH" and scratch_xy < 0.05,
+                  f"last pose reward {pose}; SCRATCH last xy success {scratch_xy:.2f}"),
+            claim("ACTOR-CRITIC reaches positions from the beginning (highest first position reward)",
+                  max(first_pos, key=first_pos.get) == "ACTOR-CRITIC",
+                  "first position reward " + ", ".join(f"{k} {v:,.1f} (xy success {first_xy[k]:.2f})"
+                                                       for k, v in first_pos.items())),
+            claim("ACTOR-CRITIC learns orientation best (highest last orientation reward)",
+                  max(last_ori, key=last_ori.get) == "ACTOR-CRITIC",
+                  "last orientation reward " + ", ".join(f"{k} {v:,.1f}" for k, v in last_ori.items())),
+            claim("COLLECT beats SCRATCH (last pose reward)", last["COLLECT"] > last["SCRATCH"],
+                  f"COLLECT {last['COLLECT']:,.1f} vs SCRATCH {last['SCRATCH']:,.1f}"),
+            claim("ACTOR is the worst KT scheme (last pose reward below ACTOR-CRITIC's and COLLECT's)",
+                  last["ACTOR"] < min(last["ACTOR-CRITIC"], last["COLLECT"]),
+                  f"ACTOR {last['ACTOR']:,.1f}, ACTOR-CRITIC {last['ACTOR-CRITIC']:,.1f}, "
+                  f"COLLECT {last['COLLECT']:,.1f}")]
 
 
 def learning_curve(run, out=None):

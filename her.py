@@ -188,13 +188,26 @@ class ReplayBuffer:
 # replaces the chunks once they hold more than twice its capacity (disk stays bounded).
 
 def _atomic_savez(path, **arrays):
-    """np.savez to `path` via a temporary file in the same folder and os.replace."""
+    """np.savez to `path` via a temporary file in the same folder and os.replace; a failed write
+    (OSError: no space, permissions) leaves no file behind and is raised."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def _remove(path):
+    """Delete a file if possible (a file that cannot be removed is skipped on load anyway)."""
+    try:
+        path.unlink()
+    except OSError:
+        pass
 
 
 def _epoch_files(folder, prefix):
@@ -213,6 +226,7 @@ def save_buffer(buffer, folder, epoch, meta):
 
     Files of epoch >= `epoch` (left by a run stopped before its checkpoint) are replaced, and
     files made obsolete by a snapshot of an earlier epoch (whose checkpoint exists by now) removed.
+    A failed write raises OSError and keeps the episodes as unsaved: the next save writes them.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -220,11 +234,11 @@ def save_buffer(buffer, folder, epoch, meta):
     chunks, snaps = _epoch_files(folder, CHUNK), _epoch_files(folder, SNAPSHOT)
     for e, f in [*chunks.items(), *snaps.items()]:
         if e >= epoch:
-            f.unlink()
+            _remove(f)
     last = max((e for e in snaps if e < epoch), default=-1)
     for e, f in [*chunks.items(), *snaps.items()]:
         if e < last or (e == last and f.name.startswith(CHUNK)):
-            f.unlink()
+            _remove(f)
     slots = np.concatenate(buffer.unsaved) if buffer.unsaved else np.zeros(0, np.int64)
     slots = np.unique(slots)  # a slot written twice holds its last episode, read from the buffer
     pending = sum(_chunk_len(f) for e, f in chunks.items() if last < e < epoch)
@@ -239,20 +253,50 @@ def save_buffer(buffer, folder, epoch, meta):
 
 
 def _chunk_len(path):
-    with np.load(path) as z:
-        return len(z["slots"])
+    """Episodes in a stored file (0 for one that cannot be read)."""
+    try:
+        with np.load(path) as z:
+            return len(z["slots"])
+    except Exception:  # noqa: BLE001 - a damaged file holds no usable episodes
+        return 0
+
+
+def _read_file(path, buffer):
+    """(slots, arrays) of one stored file, or (None, why) when it is damaged or does not fit."""
+    try:
+        with np.load(path) as z:
+            missing = [k for k in ("slots", *KEYS) if k not in z.files]
+            if missing:
+                return None, f"no array '{missing[0]}'"
+            slots, arrays = z["slots"], {k: z[k] for k in KEYS}
+    except Exception:  # noqa: BLE001 - truncated, not a zip, unreadable: all mean a damaged file
+        return None, "not a readable archive"
+    if slots.ndim != 1 or not np.issubdtype(slots.dtype, np.integer) or (
+            len(slots) and (slots.min() < 0 or slots.max() >= buffer.capacity)):
+        return None, "slot indices outside this buffer"
+    for k in KEYS:
+        want = (len(slots),) + buffer.data[k].shape[1:]
+        if arrays[k].shape != want:
+            return None, f"'{k}' has shape {arrays[k].shape}, not {want}"
+    return slots, arrays
 
 
 def load_buffer(buffer, folder, epoch, meta):
     """Refill `buffer` from the files of epochs <= `epoch`; returns (episodes restored, message).
 
     Restores nothing (0 and a sentence saying why) when the folder is missing or was written for
-    another buffer shape, capacity or task (`meta`, see buffer_meta).
+    another buffer shape, capacity or task (`meta`, see buffer_meta). A damaged file (truncated, not
+    an archive, wrong arrays or sizes, unreadable) is skipped and named in the message; the episodes
+    kept move to the front of the buffer and one snapshot replaces the files, so the folder is
+    whole again.
     """
     folder = Path(folder)
-    if not (folder / "meta.json").is_file():
+    try:
+        saved = json.loads((folder / "meta.json").read_text())
+    except FileNotFoundError:
         return 0, f"no stored replay buffer in {folder}; it refills from new episodes."
-    saved = json.loads((folder / "meta.json").read_text())
+    except (OSError, ValueError):
+        return 0, f"the stored replay buffer in {folder} has an unreadable meta.json; it refills."
     if saved != meta:
         diff = ", ".join(f"{k} {saved.get(k)} != {v}" for k, v in meta.items() if saved.get(k) != v)
         return 0, f"the stored replay buffer in {folder} does not fit this run ({diff}); it refills."
@@ -260,15 +304,40 @@ def load_buffer(buffer, folder, epoch, meta):
     start = max(snaps, default=-1)
     files = ([snaps[start]] if snaps else []) + [
         f for e, f in sorted(_epoch_files(folder, CHUNK).items()) if start < e <= epoch]
+    filled, skipped = np.zeros(buffer.capacity, bool), []
     for f in files:
-        with np.load(f) as z:
-            slots = z["slots"]
-            for k in KEYS:
-                buffer.data[k][slots] = z[k]
-            if len(slots):
-                buffer.n_episodes = max(buffer.n_episodes, int(slots.max()) + 1)
-    buffer.unsaved = []
-    return buffer.n_episodes, f"restored {buffer.n_episodes} episodes from {folder}."
+        slots, arrays = _read_file(f, buffer)
+        if slots is None:
+            skipped.append(f"{f} ({arrays})")
+            continue
+        for k in KEYS:
+            buffer.data[k][slots] = arrays[k]
+        filled[slots] = True
+    n = int(filled.sum())
+    if not filled[:n].all():  # holes left by a skipped file: the kept episodes move to the front
+        keep = np.flatnonzero(filled)
+        for k in KEYS:
+            buffer.data[k][:n] = buffer.data[k][keep]
+    buffer.n_episodes, buffer.unsaved = n, []
+    if not skipped:
+        return n, f"restored {n} episodes from {folder}."
+    note = _rewrite(buffer, folder, epoch, files)
+    kept = f"restored {n} episodes from the other files" if n else "nothing else was readable, so it refills"
+    return n, f"skipped damaged {', '.join(skipped)}; {kept}{note}."
+
+
+def _rewrite(buffer, folder, epoch, old_files):
+    """Replace the stored files by one snapshot of the buffer at `epoch`; '' or why it could not."""
+    path = folder / f"{SNAPSHOT}{epoch:05d}.npz"
+    try:
+        _atomic_savez(path, slots=np.arange(buffer.n_episodes),
+                      **{k: v[: buffer.n_episodes] for k, v in buffer.data.items()})
+    except OSError as e:
+        return f" (the folder could not be rewritten: {e.strerror or e})"
+    for f in old_files:
+        if f != path:
+            _remove(f)
+    return ""
 
 
 def _benchmark():

@@ -57,6 +57,10 @@ env.py
     -> test_env_fast_cube_pushed_at_wall_stays_in_arena
   robot="rrc2021": the 2021 fingertip inertials, nothing else
     -> test_env_rrc2021_tip_masses
+  start_yaw_walk: the authors' start yaw z_k = z_(k-1) + N(0, 1), yaw = 2 atan(z_k); default fresh
+    -> test_env_start_yaw_walk_is_the_authors_random_walk_and_the_default_is_fresh
+  info['lifted']: the held cube pose above LIFT_HEIGHT
+    -> test_env_lifted_flag_from_a_dropped_cube
 
 her.py
   HER future strategy within goal windows (T_end = window * ceil((t+1)/window))
@@ -81,6 +85,10 @@ her.py
        test_her_killed_save_never_leaves_a_loadable_half_chunk,
        test_her_buffer_of_another_shape_or_task_is_refused,
        test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer
+  a damaged buffer file is skipped in one sentence, the rest kept; a failed save leaves no file
+    -> test_her_damaged_buffer_file_is_skipped_and_the_rest_restored,
+       test_her_nothing_readable_refills_and_says_so,
+       test_her_failed_save_leaves_no_file_and_the_next_save_writes_the_episodes
 
 ddpg.py
   normalizers: clip 200, clip 5, std floor 0.01, count starting at 1
@@ -129,6 +137,14 @@ train.py
     -> test_train_worker_raising_stops_run, test_train_failing_worker_stops_run_naming_the_cause
   bad flags and unreadable checkpoints exit 2 with one sentence
     -> test_train_bad_flag_exits_2_without_traceback, test_train_usage_errors_exit_2
+  a damaged buffer chunk never blocks --resume; failed buffer saves warn, a failed checkpoint
+  stops in one sentence; logs that are not a terminal have no carriage returns
+    -> test_train_damaged_buffer_chunk_resumes_with_one_sentence_and_logs_have_no_carriage_returns,
+       test_train_failed_writes_buffer_warns_and_goes_on_checkpoint_stops_in_one_sentence
+  lifted_any / lifted_last test metrics; --start-yaw-walk goes on after --resume
+    -> test_train_rollout_lift_metrics_from_a_dropped_cube,
+       test_train_rollout_reward_terms_are_eq_3_to_5_summed_over_the_episode,
+       test_train_start_yaw_walk_goes_on_after_resume_and_progress_has_lift_columns
   presets, --quick, the shipped teacher of the KT quick presets
     -> test_train_presets_listed_and_quick_shrinks,
        test_train_kt_quick_presets_default_to_the_shipped_teacher
@@ -141,12 +157,16 @@ evaluate.py
     -> test_evaluate_goal_schedule_changes_exactly_at_rrc_times
   the same --seed gives the same trajectories (also in parallel)
     -> test_evaluate_same_seed_same_trajectories
+  --protocol train: training-type episodes, errors by hand, mean +- SE, both starts
+    -> test_evaluate_train_protocol_errors_and_standard_errors_by_hand
   --stuck: 7 random actions after 50 steps more than 4 cm off in xy
     -> test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails
   tables and figures beside the paper's; commands for missing runs; --curve
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
        test_evaluate_learning_curve_panels_from_progress
   the KT teacher: the one the KT runs used, else the shipped policy, else runs/position-s123
+  the KT figure: reward panels; the paper's four claims judged holds / does not, with the numbers
+    -> test_evaluate_kt_figure_reward_panels_and_claim_verdicts
     -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
   the paper's numbers (paper_data.json) agree across its tables (each Avg row is its column's mean)
     -> test_evaluate_paper_numbers_agree_across_tables
@@ -615,6 +635,49 @@ def test_env_inplace_reset_restores_start_state_same_physics():
             assert np.abs(a.robot_state()[0] - b.robot_state()[0]).max() < 1e-4
 
 
+def test_env_start_yaw_walk_is_the_authors_random_walk_and_the_default_is_fresh():
+    """The start yaw, written out from the env's own generator: goals (3 sample_goal calls), then
+    xy ~ clip(N(0, 0.1), +-0.1), then one N(0, 1) draw n. Default: yaw = 2 atan(n), afresh each
+    episode. start_yaw_walk: the authors' quaternion (0, 0, z_k, 1) normalised, z_k = z_(k-1) + n."""
+    for walk in (False, True):
+        e = env.make("position", physics="fast", start_yaw_walk=walk)
+        e.reset(seed=4)  # the first step of the walk (z_1), or a first fresh draw
+        z, yaws = e.unwrapped.start_yaw_z, []
+        assert (z != 0.0) == walk
+        for _ in range(60):
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = e.unwrapped.np_random.bit_generator.state
+            for _ in range(3):
+                env.sample_goal("position", rng)
+            xy = np.clip(rng.normal(0, 0.1, 2), -0.1, 0.1)
+            n = rng.normal()
+            z = z + n if walk else n
+            e.reset()
+            pos, quat = e.unwrapped.initial_cube_pose
+            q = np.array([0.0, 0.0, z, 1.0]) / math.hypot(z, 1.0)
+            assert np.allclose(pos[:2], xy, rtol=0, atol=1e-12) and np.allclose(quat, q, rtol=0, atol=1e-12)
+            sim_quat = e.unwrapped.cube_state()[1]  # where the simulator put it (after one substep)
+            assert min(np.abs(sim_quat - q).max(), np.abs(sim_quat + q).max()) < 1e-3
+            yaws.append(2 * math.atan(z))
+        assert e.unwrapped.start_yaw_z == (z if walk else 0.0)
+        off = np.degrees(np.pi - np.abs(np.array(yaws[-20:])))  # degrees from +-180 (axis-aligned)
+        if walk:  # |z_k| ~ sqrt(k): late starts lie within a few tens of degrees of +-180
+            assert np.median(off) < 45
+        else:  # fresh: |yaw| = 2 atan(|N(0, 1)|), median 2 atan(0.674) = 68 deg, so off ~ 112 deg
+            assert np.median(off) > 60
+
+
+def test_env_lifted_flag_from_a_dropped_cube():
+    """info['lifted']: the held camera pose's z above env.LIFT_HEIGHT. A cube released at 8 cm is
+    seen there at t = 0 (held until the frame at t = 100); by t = 100 it has fallen
+    0.5 g t^2 = 4.9 cm, past the floor, so it rests at 3.25 cm from then on."""
+    e = env.make("position", physics="fast", episode_steps=6)
+    e.reset(seed=0, options={"cube_pose": ((0.0, 0.0, 0.08), (0.0, 0.0, 0.0, 1.0))})
+    lifted = [e.step(np.zeros(9, np.float32))[4]["lifted"] for _ in range(6)]
+    assert lifted == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert env.CUBE_WIDTH / 2 < env.LIFT_HEIGHT < 0.056  # above the resting cube, below Pro's lowest goal
+
+
 def test_env_uniform_goal_duration_schedule():
     # the reference Pro test script's schedule: a new goal every 5000 simulator steps (24 goals)
     traj = env.sample_rrc_trajectory("pro", np.random.default_rng(0), goal_duration=5000)
@@ -1012,6 +1075,91 @@ def test_her_killed_save_never_leaves_a_loadable_half_chunk(tmp_path, monkeypatc
     assert her.load_buffer(fresh, tmp_path, 1, meta)[0] == 3
     for k in her.KEYS:
         np.testing.assert_array_equal(fresh.data[k], before[k])
+
+
+def _her_damage(path, how):
+    """Damage one stored buffer file as a full disk, a bad copy or a foreign file would."""
+    if how == "truncated":
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) * 3 // 4])
+    elif how == "garbage":
+        path.write_bytes(os.urandom(300))
+    elif how == "wrong dims":
+        with np.load(path) as z:
+            arrays = dict(z)
+        np.savez(path, **{**arrays, "obs": arrays["obs"][..., :1]})
+    else:  # unreadable: a folder where the file should be (np.load raises IsADirectoryError)
+        path.unlink()
+        path.mkdir()
+    return {"truncated": "not a readable archive", "garbage": "not a readable archive",
+            "wrong dims": "'obs' has shape", "unreadable": "not a readable archive"}[how]
+
+
+@pytest.mark.parametrize("how", ["truncated", "garbage", "wrong dims", "unreadable"])
+def test_her_damaged_buffer_file_is_skipped_and_the_rest_restored(tmp_path, how):
+    """Epochs 0-2 saved, epoch 1's chunk damaged: load keeps epochs 0 and 2 (moved to the front,
+    no empty slots), names the file and why in one sentence, and rewrites the folder so that the
+    next load is clean and gives the same buffer."""
+    T, rng = 5, np.random.default_rng(3)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    meta = her.buffer_meta(buf, task="position")
+    for epoch in range(3):
+        buf.store(_her_random_episodes(rng, 4, T))
+        her.save_buffer(buf, tmp_path, epoch, meta)
+    damaged = tmp_path / f"{her.CHUNK}00001.npz"
+    why = _her_damage(damaged, how)
+    fresh = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    n, msg = her.load_buffer(fresh, tmp_path, 2, meta)
+    assert n == fresh.n_episodes == 8
+    assert msg.startswith(f"skipped damaged {damaged} ({why}") and "restored 8 episodes" in msg
+    assert msg.endswith(".") and "\n" not in msg
+    for k in her.KEYS:  # epoch 0's episodes (slots 0-3), then epoch 2's (slots 8-11)
+        np.testing.assert_array_equal(fresh.data[k][:8], np.concatenate([buf.data[k][:4], buf.data[k][8:12]]))
+    again = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    assert her.load_buffer(again, tmp_path, 2, meta) == (8, f"restored 8 episodes from {tmp_path}.")
+    for k in her.KEYS:
+        np.testing.assert_array_equal(again.data[k][:8], fresh.data[k][:8])
+
+
+def test_her_nothing_readable_refills_and_says_so(tmp_path):
+    T, rng = 5, np.random.default_rng(4)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    meta = her.buffer_meta(buf, task="position")
+    buf.store(_her_random_episodes(rng, 4, T))
+    her.save_buffer(buf, tmp_path, 0, meta)
+    _her_damage(tmp_path / f"{her.CHUNK}00000.npz", "garbage")
+    fresh = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    n, msg = her.load_buffer(fresh, tmp_path, 0, meta)
+    assert n == fresh.n_episodes == 0 and msg.endswith("nothing else was readable, so it refills.")
+    (tmp_path / "meta.json").write_text("{not json")
+    assert her.load_buffer(fresh, tmp_path, 0, meta) == (
+        0, f"the stored replay buffer in {tmp_path} has an unreadable meta.json; it refills.")
+
+
+def test_her_failed_save_leaves_no_file_and_the_next_save_writes_the_episodes(tmp_path, monkeypatch):
+    """np.savez raising OSError (no space left) mid-write: save_buffer raises it, leaves no chunk
+    and no temporary file, and keeps the episodes unsaved; the next save writes both epochs'."""
+    T, rng = 5, np.random.default_rng(5)
+    buf = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    meta = her.buffer_meta(buf, task="position")
+    buf.store(_her_random_episodes(rng, 3, T))
+    real = np.savez
+
+    def full_disk(f, **arrays):
+        f.write(b"PK\x03\x04 half a zip")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(her.np, "savez", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        her.save_buffer(buf, tmp_path, 0, meta)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["meta.json"]
+    monkeypatch.setattr(her.np, "savez", real)
+    buf.store(_her_random_episodes(rng, 3, T))
+    her.save_buffer(buf, tmp_path, 1, meta)
+    fresh = her.ReplayBuffer(T, 2, 3, 2, size=20 * T, rng=rng)
+    assert her.load_buffer(fresh, tmp_path, 1, meta)[0] == 6
+    for k in her.KEYS:
+        np.testing.assert_array_equal(fresh.data[k], buf.data[k])
 
 
 def test_her_sampling_never_copies_the_buffer():
@@ -1820,6 +1968,20 @@ for _id, _kw in {"TrainPoint-v0": {}, "TrainPointRaise-v0": {"fail_rank": 1, "fa
     gym.register(_id, entry_point=_TrainPointEnv, max_episode_steps=_TRAIN_T, kwargs=_kw)
 
 
+_TRAIN_FAIL_WRITES = "TEST_ALL_FAIL_WRITES"
+"""Set in a train.py subprocess, this module (imported there by --env-module) makes its writes fail."""
+
+
+def _train_no_space(*args, **kwargs):
+    raise OSError(28, "No space left on device")
+
+
+if os.environ.get(_TRAIN_FAIL_WRITES) == "buffer":
+    her.np.savez = _train_no_space
+elif os.environ.get(_TRAIN_FAIL_WRITES) == "checkpoint":
+    ddpg.save_checkpoint = _train_no_space
+
+
 def _train_subprocess_env():
     """os.environ for a train.py subprocess: this folder importable, no torchrun variables."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parent),
@@ -1829,9 +1991,12 @@ def _train_subprocess_env():
     return env
 
 
-def _train_run(tmp_path, *args, launcher=None, timeout=120):
-    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess."""
+def _train_run(tmp_path, *args, launcher=None, timeout=120, fail_writes=None):
+    """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess.
+    fail_writes: 'buffer' or 'checkpoint' makes those writes raise OSError in the workers."""
     env = _train_subprocess_env()
+    if fail_writes:
+        env[_TRAIN_FAIL_WRITES] = fail_writes
     cmd = (launcher or [sys.executable]) + [str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
                                             "--no-tensorboard", *args]
     return subprocess.run(cmd, cwd=_TRAIN_ROOT, env=env, capture_output=True, text=True, timeout=timeout,
@@ -1974,6 +2139,108 @@ def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_p
         assert n == (done + 1) * per_worker  # the restored episodes plus one new epoch
         for k in her.KEYS:  # epoch 0's episodes are still there, unchanged, after the resume
             np.testing.assert_array_equal(buf.data[k][:per_worker], chunk0[rank][k])
+
+
+@pytest.mark.slow
+def test_train_damaged_buffer_chunk_resumes_with_one_sentence_and_logs_have_no_carriage_returns(tmp_path):
+    """The issue's case: 2 workers, worker 1's chunk cut to 3/4 of its size, then --resume: exit 0,
+    worker 1 names the skipped file and restores nothing of it, worker 0 restores all; output that
+    is not a terminal (pipes here, as nohup or CI) has progress lines but no carriage returns."""
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "2", "--epochs", "1", "--name", "dmg")
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "dmg"
+    chunk = run / "buffers" / "worker1" / f"{her.CHUNK}00000.npz"
+    _her_damage(chunk, "truncated")
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "2")
+    assert r.returncode == 0, r.stderr
+    out = r.stdout + r.stderr
+    assert "worker 0: restored 7 episodes" in out
+    assert (f"worker 1: skipped damaged {chunk} (not a readable archive); nothing else was readable, "
+            "so it refills.") in out, out
+    assert "Traceback" not in out and "\r" not in out
+    assert "dmg: 3/3 cycles after" in r.stderr  # the progress line at the end of the run
+    assert _train_load(run / "checkpoint.pt")["epoch"] == 1
+
+
+@pytest.mark.slow
+def test_train_failed_writes_buffer_warns_and_goes_on_checkpoint_stops_in_one_sentence(tmp_path):
+    """No space for the replay buffer: one warning line per worker and epoch, the run finishes.
+    No space for the checkpoint: the run stops with exit code 1 and one sentence, no traceback."""
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "1", "--epochs", "2", "--name", "nobuf",
+                   fail_writes="buffer")
+    assert r.returncode == 0, r.stderr
+    warning = (f"worker 0: could not save the replay buffer to {tmp_path / 'nobuf' / 'buffers' / 'worker0'} "
+               "(No space left on device); training goes on and the next epoch tries to save again.")
+    assert r.stdout.count(warning) == 2, r.stdout
+    assert _train_load(tmp_path / "nobuf" / "checkpoint.pt")["epoch"] == 1
+    assert not list((tmp_path / "nobuf" / "buffers" / "worker0").glob("*.npz"))
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "1", "--epochs", "2", "--name", "nockpt",
+                   fail_writes="checkpoint")
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"train.py: worker 0 failed: CheckpointError: could not write "
+                           f"{tmp_path / 'nockpt' / 'checkpoint.pt'} (No space left on device), so the run "
+                           "stopped; the previous checkpoint is intact"), last
+    assert not (tmp_path / "nockpt" / "checkpoint.pt").exists()
+
+
+class _TrainDropStart(gym.Wrapper):
+    """Every episode starts with the cube released at 8 cm (see test_env_lifted_flag_from_a_dropped_cube)."""
+
+    def reset(self, **kwargs):
+        return self.env.reset(options={"cube_pose": ((0.02, 0.0, 0.08), (0.0, 0.0, 0.0, 1.0))})
+
+
+def test_train_rollout_lift_metrics_from_a_dropped_cube():
+    """lifted_any / lifted_last of train.rollout: a dropped cube is lifted at step 1 only; a cube
+    resting on the floor never."""
+    zero = SimpleNamespace(act=lambda o, g, **kw: np.zeros(9, np.float32))
+    for wrap, want in ((_TrainDropStart, (1.0, 0.0)), (lambda e: e, (0.0, 0.0))):
+        e = wrap(env.make("position", physics="fast", episode_steps=4))
+        _, st = train.rollout(e, zero, 2, 4, False, (0.0, 0.0), np.random.default_rng(0), train.Clock())
+        assert (list(st["lifted_any"]), list(st["lifted_last"])) == ([want[0]] * 2, [want[1]] * 2)
+
+
+def test_train_rollout_reward_terms_are_eq_3_to_5_summed_over_the_episode():
+    """reward_pos / reward_ori / reward_pose of train.rollout (the KT figure's panels), against Eq. 3-5
+    written out here on the episode's own achieved goals ag_(t+1) and goals g_t (scipy angles)."""
+    rng = np.random.default_rng(0)
+    shaky = SimpleNamespace(act=lambda o, g, **kw: rng.uniform(-0.3, 0.3, 9).astype(np.float32))
+    e = env.make("pro", physics="fast", episode_steps=12, steps_per_goal=4)
+    e.reset(seed=3)
+    ep, st = train.rollout(e, shaky, 2, 12, False, (0.0, 0.0), np.random.default_rng(0), train.Clock())
+    for i in range(2):
+        ag, g = ep["ag"][i, 1:].astype(np.float64), ep["g"][i].astype(np.float64)
+        r_xy = -(np.linalg.norm(ag[:, :2] - g[:, :2], axis=1) > 0.02).astype(float)
+        dz = g[:, 2] - ag[:, 2]
+        r_z = np.where(dz > 0, -20 * np.abs(dz), -10 * np.abs(dz))
+        angle = (Rotation.from_quat(g[:, 3:]).inv() * Rotation.from_quat(ag[:, 3:])).magnitude()
+        r_ori = -(angle > 0.384).astype(float)
+        assert st["reward_pos"][i] == pytest.approx((r_xy + r_z).sum(), abs=1e-4)  # float32 episode arrays
+        assert st["reward_ori"][i] == r_ori.sum()
+        assert st["reward_pose"][i] == pytest.approx(st["reward_pos"][i] + st["reward_ori"][i])
+
+
+@pytest.mark.slow
+def test_train_start_yaw_walk_goes_on_after_resume_and_progress_has_lift_columns(tmp_path):
+    """--start-yaw-walk: the walk's z is saved with each checkpoint and restored on --resume (set
+    to 1e6 in the checkpoint, it is 1e6 +- a few N(0, 1) steps one short epoch later)."""
+    short = ["--quick", "--physics", "fast", "--workers", "1", "--cycles", "1", "--batches", "1",
+             "--rollouts", "1", "--test-rollouts", "1"]
+    r = _train_run(tmp_path, *short, "--epochs", "1", "--start-yaw-walk", "--name", "yaw", timeout=300)
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "yaw"
+    ck = ddpg.load_checkpoint(run / "checkpoint.pt")
+    z0 = ck["rng"]["workers"][0]["start_yaw_z"]
+    assert z0 != 0.0 and ck["config"]["start_yaw_walk"] is True
+    ck["rng"]["workers"][0]["start_yaw_z"] = 1e6
+    ddpg.save_checkpoint(run / "checkpoint.pt", ck)
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "2", timeout=300)
+    assert r.returncode == 0, r.stderr
+    z1 = ddpg.load_checkpoint(run / "checkpoint.pt")["rng"]["workers"][0]["start_yaw_z"]
+    assert 0 < abs(z1 - 1e6) < 20  # 2 resets: |sum of 2 N(0, 1)| < 20
+    rows = _train_progress(run)
+    assert all(r["lifted_any"] in ("0.0", "1.0") and r["lifted_last"] in ("0.0", "1.0") for r in rows)
 
 
 @pytest.mark.slow
@@ -2239,6 +2506,49 @@ def test_evaluate_same_seed_same_trajectories():
     assert r1[0]["trajectory"] != r1[1]["trajectory"]
 
 
+def _evaluate_hold_fingers(obs):
+    """PD torques that hold the fingers at their start joints (they then never touch the cube)."""
+    q, dq = obs["observation"][:9], obs["observation"][9:18]
+    return np.clip(3.0 * (env.Q_INIT - q) - 0.1 * dq, -env.ACTION_MAX, env.ACTION_MAX)
+
+
+@pytest.mark.parametrize("start", evaluate.TRAIN_STARTS)
+def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, start):
+    """--protocol train. (1) Fingers held still, the cube stays where it starts, so an episode's
+    errors follow from its start and its 3 goals, written out from an env reset with the same
+    seed. (2) The CLI's summary is the mean and SD / sqrt(n) of its episodes, with the seeds
+    (seed, i) of (1)."""
+    for seed in (11, 12):
+        ep = evaluate.run_train_episode(_evaluate_hold_fingers, "position", seed=seed, physics="fast",
+                                        start=start)
+        e = env.make("position", physics="fast", noisy_reset=start == "train")
+        e.reset(seed=seed)
+        p0 = np.array(e.unwrapped.initial_cube_pose[0])
+        if start == "rrc":
+            assert np.array_equal(p0, [0.0, 0.0, env.CUBE_WIDTH / 2])
+        goals = np.array([e.unwrapped.trajectory[k // 30][1] for k in range(90)])  # goal of each action
+        d = goals - p0
+        assert ep["xy_error"] == pytest.approx(np.linalg.norm(d[:, :2], axis=1).mean(), abs=1e-4)
+        assert ep["pos_error"] == pytest.approx(np.linalg.norm(d, axis=1).mean(), abs=1e-3)  # z settles
+        assert ep["success"] == float(np.linalg.norm(d[-1]) <= 0.02) and ep["steps"] == 90
+        assert ep["lifted_any"] == ep["lifted_last"] == 0.0
+    out = tmp_path / "train.json"
+    args = ["--policy", "zero", "--protocol", "train", "--start", start, "--episodes", "3", "--seed", "2",
+            "--workers", "1", "--physics", "fast", "--json", str(out)]
+    assert evaluate.main(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["protocol"] == "train" and doc["start"] == start and len(doc["episodes"]) == 3
+    zero = [evaluate.run_train_episode(lambda o: np.zeros(9, np.float32), "position", physics="fast",
+                                       seed=int(np.random.SeedSequence([2, i]).generate_state(1)[0]),
+                                       start=start) for i in range(3)]
+    assert doc["episodes"] == zero
+    for k in evaluate.TRAIN_KEYS:
+        x = np.array([ep[k] for ep in zero])
+        assert doc[k]["mean"] == pytest.approx(x.mean())
+        assert doc[k]["se"] == pytest.approx(x.std(ddof=1) / 3**0.5)
+    assert evaluate.main(args[:-2] + ["--stuck"]) == 2  # RRC-only options are refused
+
+
 def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():
     h = evaluate.StuckHeuristic()
     pattern = []
@@ -2381,6 +2691,41 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
                      "0.0300/3.0000", "0.1654/2.5957", "0.0400/4.0000", "0.0215/2.0159", "0.0241/2.2000"]
     assert any("--preset dr-scratch --seed 0" in x for x in raw)
+
+
+def _evaluate_kt_progress(folder, pos, ori, xy, epochs=25):
+    """A Pro run's progress.csv with linear reward curves pos / ori = (first, last) and xy success."""
+    with open(folder / "progress.csv", "w") as f:
+        f.write("epoch,env_steps,wall_time,success_rate,xy_success,reward_pos,reward_ori,reward_pose\n")
+        for e in range(epochs):
+            p, o = (np.interp(e, [0, epochs - 1], v) for v in (pos, ori))
+            f.write(f"{e},{(e + 1) * 9900},1.0,0.0,{xy},{p},{o},{p + o}\n")
+
+
+def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
+    """--figure kt draws reward_pos / reward_ori / reward_pose and judges the paper's four claims on
+    the first / last 10 epochs: all hold on curves made to fit them; reordering two schemes makes
+    exactly the claims that depend on them fail; a missing run gives no verdicts."""
+    runs = tmp_path / "runs"
+    curves = {"pro-actor-critic": ((-40, -20), (-80, -40), 0.5), "pro-actor": ((-60, -50), (-85, -80), 0.2),
+              "pro-collect": ((-70, -30), (-90, -50), 0.3), "pro-scratch": ((-150, -140), (-90, -89), 0.0)}
+    for preset, (pos, ori, xy) in curves.items():
+        _evaluate_fake_run(runs, f"{preset}-s123", [-1.0], task="pro")
+        _evaluate_kt_progress(runs / f"{preset}-s123", pos, ori, xy)
+    out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
+    verdicts = [line.split(maxsplit=1)[0] for line in out.splitlines() if line.startswith("  ") and
+                ("holds" in line[:16])]
+    assert verdicts == ["holds"] * 5, out
+    assert (tmp_path / "fig" / "figure_kt.png").stat().st_size > 10_000
+    # first 10 epochs of pos: AC -40 .. -32.5 (mean -36.25); 'last pose' of SCRATCH: -229 .. -229.5
+    assert "ACTOR-CRITIC -36.2" in out or "ACTOR-CRITIC -36.3" in out
+    _evaluate_kt_progress(runs / "pro-actor-s123", (-30, -10), (-60, -30), 0.6)  # ACTOR now the best
+    out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
+    lines = [line for line in out.splitlines() if "hold" in line[:16]]
+    assert [line.split(maxsplit=1)[0] for line in lines] == ["holds", "does", "does", "holds", "does"], out
+    shutil.rmtree(runs / "pro-collect-s123")
+    out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
+    assert "need all four runs (missing: COLLECT)" in out and "holds" not in out
 
 
 def test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run(tmp_path, monkeypatch):

@@ -118,6 +118,9 @@ class Config:
     xy_threshold: float = arg(0.02, "r_xy success radius in m (Eq. 3; the reference code used 0.016)")
     ori_threshold: float = arg(0.384, "r_ori threshold in rad (Eq. 5, 22 deg; the reference Pro script used "
                                       "0.5236 = 30 deg)")
+    start_yaw_walk: bool = arg(False, "start yaw as the authors' code draws it, a random walk over each "
+                               "worker's resets (z += N(0, 1), yaw = 2 atan(z)); default: a fresh "
+                               "2 atan(N(0, 1)) per episode")
     reset_mode: str = arg("inplace", "env reset: 'inplace' (reset body states, fast) or 'exact' (rebuild the "
                                      "world, as the reference)")
     physics: str = arg("official", "collision geometry: 'official' (trifinger_simulation's) or 'fast' "
@@ -260,7 +263,9 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
     episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
     actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success
     / xy_success (xy error <= xy_threshold, what r_xy of Eq. 3 rewards), mean pos_error / xy_error /
-    ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards).
+    ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards), lifted_any /
+    lifted_last: info['lifted'] (cube env) at any step / at the last step, reward_pos / reward_ori /
+    reward_pose: the episode's sum of info['r_pos'] (r_xy + r_z), of info['r_ori'] (pro), of both.
     With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
     Seconds spent stepping the env and choosing actions go to clock(parts[0]) and clock(parts[1]).
     """
@@ -269,13 +274,13 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
     ep = {"obs": np.zeros((n, T + 1, od), np.float32), "ag": np.zeros((n, T + 1, gd), np.float32),
           "g": np.zeros((n, T, gd), np.float32),
           "actions": np.zeros((n, T, env.action_space.shape[0]), np.float32)}
-    stats = {k: np.full(n, np.nan) for k in (*SUCCESS_KEYS, *ERROR_KEYS, "score")}
+    stats = {k: np.full(n, np.nan) for k in (*SUCCESS_KEYS, *ERROR_KEYS, *LIFT_KEYS, *REWARD_KEYS, "score")}
     for i in range(n):
         with clock(parts[0]):
             o, _ = env.reset()
         policy = teacher if teacher is not None and teacher_mask[i] else agent
         greedy = not explore or (policy is teacher and det_mask[i])
-        score, errors = 0.0, {k: [] for k in ERROR_KEYS}
+        score, errors, lifted, terms = 0.0, {k: [] for k in ERROR_KEYS}, [], np.zeros(2)
         for t in range(T):
             ep["obs"][i, t], ep["ag"][i, t], ep["g"][i, t] = (o["observation"], o["achieved_goal"],
                                                               o["desired_goal"])
@@ -288,6 +293,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
             score += float(info.get("rrc_score", r))
             for k in ERROR_KEYS:
                 errors[k].append(info.get(k, np.nan))
+            lifted.append(info.get("lifted", np.nan))
+            terms += (info.get("r_pos", np.nan), info.get("r_ori", np.nan))
             if terminated or (truncated and t < T - 1):
                 raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
                                    "needs fixed-length goal envs (no termination).")
@@ -297,6 +304,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
         for k in ERROR_KEYS:
             stats[k][i] = np.mean(errors[k])
         stats["score"][i] = score
+        stats["lifted_any"][i], stats["lifted_last"][i] = max(lifted), lifted[-1]
+        stats["reward_pos"][i], stats["reward_ori"][i], stats["reward_pose"][i] = *terms, terms.sum()
     if teacher is not None:
         stats["teacher"] = np.asarray(teacher_mask, dtype=float)
     return ep, stats
@@ -304,6 +313,10 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
 SUCCESS_KEYS = ("is_success", "pos_success", "ori_success", "xy_success")  # info flags at the last step
 
 ERROR_KEYS = ("pos_error", "xy_error", "ori_error")  # info errors, averaged over an episode's steps
+
+LIFT_KEYS = ("lifted_any", "lifted_last")  # info['lifted'] at any step / at the last step
+
+REWARD_KEYS = ("reward_pos", "reward_ori", "reward_pose")  # per-episode sums of the paper's reward terms
 
 
 def update_normalizer(agent, episodes, T, her_args, rng):
@@ -358,7 +371,13 @@ class Worker:
         """Average the epoch's metrics over workers, save buffer and checkpoint, write progress."""
         local = epoch_metrics(losses, explore, test, noise, epoch)
         with clock("buffer"):
-            mb = her.save_buffer(self.buffer, self.buffer_dir, epoch, self.buffer_meta)
+            try:
+                mb = her.save_buffer(self.buffer, self.buffer_dir, epoch, self.buffer_meta)
+            except OSError as e:  # disk full, permissions: train on, save these episodes next epoch
+                mb = float("nan")
+                (self.log.pbar.write if self.log else print)(
+                    f"worker {self.rank}: could not save the replay buffer to {self.buffer_dir} "
+                    f"({e.strerror or e}); training goes on and the next epoch tries to save again.")
         local.update({f"time_{k}": v for k, v in clock.seconds.items()})
         local["time_learn"] = sum(clock.seconds[k] for k in ("normalizer", "sample", "update"))
         local.update({"time_epoch": time.perf_counter() - clock.start, "buffer_mb": mb})
@@ -366,7 +385,8 @@ class Worker:
         self.env_steps += self.steps_per_epoch
         self.stop.last_epoch_s = metrics["time_epoch"]
         states = [None] * self.world
-        dist.all_gather_object(states, rng_state(self.rng))
+        walk = getattr(self.env.unwrapped, "start_yaw_z", None)  # the start-yaw walk goes on after --resume
+        dist.all_gather_object(states, {**rng_state(self.rng), "start_yaw_z": walk})
         if self.rank == 0:
             self.log.epoch(self, epoch, metrics, states)
 
@@ -404,6 +424,8 @@ def setup_worker(rank, world, cfg, run_path, stop):
         states = ckpt.get("rng", {}).get("workers") or []
         if len(states) == world:
             set_rng_state(w.rng, states[rank])
+            if states[rank].get("start_yaw_z") is not None:
+                w.env.unwrapped.start_yaw_z = states[rank]["start_yaw_z"]
         _, message = her.load_buffer(w.buffer, w.buffer_dir, ckpt["epoch"], w.buffer_meta)
         print(f"worker {rank}: {message}", flush=True)
     elif cfg.init_from:
@@ -426,7 +448,8 @@ def make_env(cfg):
 
     return cube_env.make(cfg.task, reward=cfg.reward, domain_randomization=cfg.domain_randomization,
                          xy_threshold=cfg.xy_threshold, ori_threshold=cfg.ori_threshold,
-                         reset_mode=cfg.reset_mode, physics=cfg.physics, robot=cfg.robot)
+                         reset_mode=cfg.reset_mode, physics=cfg.physics, robot=cfg.robot,
+                         start_yaw_walk=cfg.start_yaw_walk)
 
 
 def episode_length(env):
@@ -510,6 +533,10 @@ def epoch_metrics(losses, explore, test, noise, epoch):
 
 
 # ------------------------------------------------------- stopping, timing, logs and checkpoints
+class CheckpointError(RuntimeError):
+    """A checkpoint could not be written: the run stops with one sentence (no traceback)."""
+
+
 class StopFlag:
     """A stop requested by a signal (SIGTERM / SIGINT, here or to the parent) or by --deadline.
 
@@ -597,12 +624,10 @@ class RunLog:
 
     def __init__(self, cfg, run_path, start_epoch):
         from torch.utils.tensorboard import SummaryWriter
-        from tqdm import tqdm
 
         self.cfg, self.run_path = cfg, run_path
         self.writer = SummaryWriter(str(run_path), purge_step=start_epoch) if cfg.tensorboard else None
-        self.pbar = tqdm(total=(cfg.epochs - start_epoch) * cfg.cycles, unit="cycle", mininterval=1.0,
-                         dynamic_ncols=True, desc=run_path.name)
+        self.pbar = progress_bar((cfg.epochs - start_epoch) * cfg.cycles, run_path.name, "cycle")
         self.t_start, self.wall_before = time.time(), truncate_progress(run_path / "progress.csv",
                                                                        start_epoch)
 
@@ -615,9 +640,12 @@ class RunLog:
                "wall_time": round(self.wall_before + time.time() - self.t_start, 2),
                **progress_fields(metrics, self.cfg)}
         ckpt = make_checkpoint(w.agent, self.cfg, epoch, w.env_steps, states, {**row, "best": w.best})
-        ddpg.save_checkpoint(str(w.ckpt_path), ckpt)
-        if improved:
-            ddpg.save_checkpoint(str(self.run_path / "best.pt"), ckpt)
+        for path in (w.ckpt_path, self.run_path / "best.pt") if improved else (w.ckpt_path,):
+            try:
+                ddpg.save_checkpoint(str(path), ckpt)
+            except OSError as e:
+                raise CheckpointError(f"could not write {path} ({e.strerror or e}), so the run stopped; "
+                                      "the previous checkpoint is intact") from None
         write_progress(self.run_path / "progress.csv", row)
         if self.writer is not None:
             for k, v in row.items():
@@ -632,6 +660,49 @@ class RunLog:
         self.pbar.close()
         if self.writer is not None:
             self.writer.close()
+
+
+LOG_EVERY_S = 30.0
+"""Seconds between progress lines when the output is not a terminal (nohup ... > log, CI)."""
+
+
+def progress_bar(total, desc, unit, file=None, disable=False):
+    """tqdm on a terminal; in a log file (not a terminal) a LineProgress, which writes whole lines."""
+    from tqdm import tqdm
+
+    file = file or sys.stderr
+    if disable or getattr(file, "isatty", lambda: False)():
+        return tqdm(total=total, desc=desc, unit=unit, mininterval=1.0, dynamic_ncols=True, file=file,
+                    disable=disable)
+    return LineProgress(total, desc, unit, file)
+
+
+class LineProgress:
+    """The progress bar calls used here, as one line at most every LOG_EVERY_S seconds (no '\\r')."""
+
+    def __init__(self, total, desc, unit, file):
+        self.total, self.desc, self.unit, self.file, self.n, self.postfix = total, desc, unit, file, 0, ""
+        self.start = self.last = time.time()
+
+    def update(self, k=1):
+        self.n += k
+        if time.time() - self.last >= LOG_EVERY_S:
+            self._line()
+
+    def set_postfix_str(self, text):
+        self.postfix = text
+
+    def write(self, text):
+        print(text, flush=True)
+
+    def close(self):
+        self._line()
+
+    def _line(self):
+        self.last = time.time()
+        extra = f", {self.postfix}" if self.postfix else ""
+        print(f"{self.desc}: {self.n:,}/{self.total:,} {self.unit}s after {self.last - self.start:.0f} s"
+              f"{extra}", file=self.file, flush=True)
 
 
 def make_checkpoint(agent, cfg, epoch, env_steps, rng_states, metrics):
@@ -656,9 +727,10 @@ def truncate_progress(path, start_epoch):
 PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "critic_loss", "q_mean",
             "time_epoch", "time_env", "time_act", "time_learn",
             # test episodes: progress before success_rate moves
-            "xy_success", "xy_error", "pos_error", *(f"time_{k}" for k in TIME_PARTS[2:]), "buffer_mb")
+            "xy_success", "xy_error", "pos_error", *LIFT_KEYS, "reward_pos",
+            *(f"time_{k}" for k in TIME_PARTS[2:]), "buffer_mb")
 
-PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error")
+PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error", "reward_ori", "reward_pose")
 
 
 def progress_fields(metrics, cfg):
@@ -969,7 +1041,7 @@ def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_p
         dist.destroy_process_group()
     except BaseException as e:  # noqa: BLE001 - everything is reported to the parent
         errors.put((rank, time.time(), _is_collective_error(e), f"{type(e).__name__}: {e}",
-                    traceback.format_exc()))
+                    "" if isinstance(e, CheckpointError) else traceback.format_exc()))
         sys.exit(1)
 
 
