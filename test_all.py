@@ -141,6 +141,8 @@ train.py
   stops in one sentence; logs that are not a terminal have no carriage returns
     -> test_train_damaged_buffer_chunk_resumes_with_one_sentence_and_logs_have_no_carriage_returns,
        test_train_failed_writes_buffer_warns_and_goes_on_checkpoint_stops_in_one_sentence
+  --refill-episodes: a lost buffer is refilled with exploration episodes before the first update
+    -> test_train_refill_episodes_fill_a_lost_buffer_before_the_first_update
   lifted_any / lifted_last test metrics; --start-yaw-walk goes on after --resume
     -> test_train_rollout_lift_metrics_from_a_dropped_cube,
        test_train_rollout_reward_terms_are_eq_3_to_5_summed_over_the_episode,
@@ -2160,6 +2162,25 @@ def test_train_damaged_buffer_chunk_resumes_with_one_sentence_and_logs_have_no_c
     assert "Traceback" not in out and "\r" not in out
     assert "dmg: 3/3 cycles after" in r.stderr  # the progress line at the end of the run
     assert _train_load(run / "checkpoint.pt")["epoch"] == 1
+
+
+@pytest.mark.slow
+def test_train_refill_episodes_fill_a_lost_buffer_before_the_first_update(tmp_path):
+    """--resume --refill-episodes 12 with the buffer folder gone: 6 rounds of 2 exploration episodes
+    (stored, counted in env_steps) before epoch 1; with the buffer present nothing is refilled."""
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "1", "--epochs", "1", "--name", "refill")
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "refill"
+    shutil.rmtree(run / "buffers")
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "2", "--refill-episodes", "12")
+    assert r.returncode == 0, r.stderr
+    assert "refilling the replay buffers: 12 exploration episodes per worker" in r.stdout, r.stdout
+    assert [int(x["env_steps"]) for x in _train_progress(run)] == [70, 70 + 12 * _TRAIN_T + 70]
+    buf = her.ReplayBuffer(_TRAIN_T, 4, 2, 2, size=5000)
+    meta = her.buffer_meta(buf, task="TrainPoint-v0")
+    assert her.load_buffer(buf, run / "buffers" / "worker0", 1, meta)[0] == 12 + 7  # refill + epoch 1
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "3", "--refill-episodes", "12")
+    assert r.returncode == 0 and "refilling" not in r.stdout, r.stdout  # 19 episodes restored
 
 
 @pytest.mark.slow

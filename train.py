@@ -160,6 +160,10 @@ class Config:
                                       "tuning); epochs restart at 0")
     resume: str | None = arg(None, "continue the run in this folder from its checkpoint.pt (its config.json; "
                                    "given flags override)")
+    refill_episodes: int = arg(0, "--resume: a worker whose restored buffer holds fewer episodes first "
+                                  "collects up to this many exploration episodes with the current policy "
+                                  "(stored and normalized, no updates), e.g. on a machine without the "
+                                  "stored buffers; 0: off")
     kt: str | None = arg(None, "knowledge transfer mode for --task pro: actor-critic, actor, collect or "
                                "scratch (kt.py)")
     teacher: str | None = arg(None, "position-task teacher checkpoint for --kt actor-critic / actor / collect"
@@ -433,9 +437,35 @@ def setup_worker(rank, world, cfg, run_path, stop):
     ddpg.broadcast_from_rank0(w.agent)  # fresh inits differ across workers (seed + rank)
     # the first reset seeds the env (seed + rank); a resumed run draws a fresh env seed from its RNG
     w.env.reset(seed=cfg.seed + rank if w.start_epoch == 0 else int(w.rng.integers(2**31)))
+    if cfg.resume and cfg.refill_episodes:
+        refill(w, cfg)
     if rank == 0:
         w.log = RunLog(cfg, run_path, w.start_epoch)
     return w
+
+
+def refill(w, cfg):
+    """--refill-episodes: before the first update of a resumed run, every worker collects exploration
+    episodes with the current policy (stored, normalized, no updates) until the emptiest buffer holds
+    refill_episodes (or is full), so that the first updates do not fit a near-empty buffer."""
+    want = min(cfg.refill_episodes, w.buffer.capacity)
+    short = torch.tensor([float(max(0, want - w.buffer.n_episodes))])
+    dist.all_reduce(short, op=dist.ReduceOp.MAX)  # every worker runs the same number of rounds
+    rounds = math.ceil(short.item() / cfg.rollouts)
+    if not rounds:
+        return
+    w.say(f"refilling the replay buffers: {rounds * cfg.rollouts} exploration episodes per worker with "
+          "the current policy before the first update")
+    clock, noise = Clock(), (cfg.noise_eps, cfg.random_eps)
+    for _ in range(rounds):
+        if w.stop.requested():
+            return
+        episodes, _ = rollout(w.env, w.agent, cfg.rollouts, w.T, True, noise, w.rng, clock)
+        w.buffer.store(episodes)
+        update_normalizer(w.agent, episodes, w.T, w.her_args, w.rng)
+    w.env_steps += rounds * cfg.rollouts * w.T * w.world
+    w.say(f"refilled: the buffers hold {w.buffer.n_episodes} episodes (worker {w.rank}) after "
+          f"{time.perf_counter() - clock.start:.0f} s")
 
 
 def make_env(cfg):
@@ -847,6 +877,8 @@ def parse_config(argv=None):
 
 def check_config(cfg):
     """Refuse settings that cannot work, with one sentence naming the fix (UsageError)."""
+    if cfg.refill_episodes < 0:
+        raise UsageError(f"--refill-episodes must be >= 0, got {cfg.refill_episodes}.")
     for k in ("workers", "epochs", "cycles", "rollouts", "batches", "batch_size", "buffer_size"):
         if getattr(cfg, k) < 1:
             raise UsageError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(cfg, k)}.")
