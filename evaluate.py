@@ -118,7 +118,7 @@ def run_train_episode(policy, task, *, seed=0, physics="official", start="train"
     obs, _ = e.reset(seed=seed)
     score, xy, pos, lifted = 0.0, [], [], []
     for _ in range(e.unwrapped.max_steps):
-        obs, _, _, truncated, info = e.step(np.asarray(policy(obs), dtype=np.float32))
+        obs, _, _, _, info = e.step(np.asarray(policy(obs), dtype=np.float32))
         score += info["rrc_score"]
         xy.append(info["xy_error"])
         pos.append(info["pos_error"])
