@@ -408,6 +408,7 @@ RAW_KINDS = {"DR": ("dr-scratch", "trained with DR from scratch"),
 TABLE4_METHODS = {"ACTOR-CRITIC": "pro-actor-critic", "ACTOR": "pro-actor", "COLLECT": "pro-collect",
                   "SCRATCH": "pro-scratch"}
 KT_PRESETS = ("pro-actor-critic", "pro-actor", "pro-collect")  # the runs that need a teacher
+KT_BUDGET = ("workers", "physics", "epochs")  # settings a missing KT run copies from an existing one
 FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers), panels, runs, seeds
     "2": ("figure2", "Figure 2: success rate (final goal achieved) vs env steps, mean over seeds.",
           ("(i) converges fastest and most stably; (ii) and (iii) slower; (iv) r_dis with HER very slow; "
@@ -461,8 +462,22 @@ class Tables:
                "--name", folder.name] + (["--quick"] if self.quick else [])
         if preset == "dr-tune":
             cmd += ["--init-from", str(self.folder("position", seed) / "checkpoint.pt")]
-        teacher = PRETRAINED if PRETRAINED.is_file() else self.folder("position", KT_SEED) / "checkpoint.pt"
+        if preset not in TABLE4_METHODS.values():
+            return cmd
+        sibling = self.kt_sibling_config()  # a KT run exists: the others get its teacher and budget
+        cmd += [f for k in KT_BUDGET if k in sibling for f in (f"--{k.replace('_', '-')}", str(sibling[k]))]
+        teacher = sibling.get("teacher") or (PRETRAINED if PRETRAINED.is_file()
+                                             else self.folder("position", KT_SEED) / "checkpoint.pt")
         return cmd + (["--teacher", rel(teacher)] if preset in KT_PRESETS else [])
+
+    def kt_sibling_config(self):
+        """config.json of the first existing Table 4 run (seed KT_SEED), {} if none: the four KT runs
+        share one teacher and one budget (KT_BUDGET settings)."""
+        for preset in TABLE4_METHODS.values():
+            cfg = self.folder(preset, KT_SEED) / "config.json"
+            if cfg.is_file():
+                return json.loads(cfg.read_text())
+        return {}
 
     def need(self, preset, seed, file):
         """folder(preset, seed)/file, trained first with --train; None (and listed) if missing. Runs

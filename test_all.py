@@ -2749,6 +2749,26 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
     assert "need all four runs (missing: COLLECT)" in out and "holds" not in out
 
 
+def test_evaluate_missing_kt_runs_copy_the_teacher_and_budget_of_an_existing_one(tmp_path):
+    runs = tmp_path / "runs"
+    teacher = tmp_path / "kt-teacher.pt"
+    _evaluate_fake_run(runs, "pro-scratch-s123", [-1.0], epochs=2, task="pro",
+                       config={"workers": 1, "physics": "fast", "teacher": None})
+    t = evaluate.Tables(runs, progress=False)
+    resume = ["python", "train.py", "--resume", str(runs / "pro-scratch-s123")]
+    assert t.train_command("pro-scratch", 123) == resume
+    # the scratch run names no teacher: the shipped policy teaches, with the scratch run's budget
+    assert t.train_command("pro-actor", 123)[-8:] == ["--workers", "1", "--physics", "fast", "--epochs", "2",
+                                                      "--teacher", evaluate.rel(evaluate.PRETRAINED)]
+    _evaluate_fake_run(runs, "pro-actor-critic-s123", [-1.0], epochs=40, task="pro",
+                       config={"workers": 1, "physics": "fast", "teacher": str(teacher)})
+    # the first existing run in Table 4's order (ACTOR-CRITIC) sets teacher and budget
+    assert t.train_command("pro-collect", 123)[-8:] == ["--workers", "1", "--physics", "fast",
+                                                        "--epochs", "40", "--teacher", str(teacher)]
+    assert "--teacher" not in t.train_command("position", 0)
+    assert "--epochs" not in t.train_command("fig2-ii", 0)
+
+
 def test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run(tmp_path, monkeypatch):
     runs = tmp_path / "runs"
     t = evaluate.Tables(runs, progress=False)
