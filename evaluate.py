@@ -464,20 +464,22 @@ class Tables:
             cmd += ["--init-from", str(self.folder("position", seed) / "checkpoint.pt")]
         if preset not in TABLE4_METHODS.values():
             return cmd
-        sibling = self.kt_sibling_config()  # a KT run exists: the others get its teacher and budget
+        sibling = next(iter(self.kt_configs()), {})  # a KT run exists: the others get its budget
         cmd += [f for k in KT_BUDGET if k in sibling for f in (f"--{k.replace('_', '-')}", str(sibling[k]))]
-        teacher = sibling.get("teacher") or (PRETRAINED if PRETRAINED.is_file()
+        teacher = self.kt_runs_teacher() or (PRETRAINED if PRETRAINED.is_file()
                                              else self.folder("position", KT_SEED) / "checkpoint.pt")
         return cmd + (["--teacher", rel(teacher)] if preset in KT_PRESETS else [])
 
-    def kt_sibling_config(self):
-        """config.json of the first existing Table 4 run (seed KT_SEED), {} if none: the four KT runs
-        share one teacher and one budget (KT_BUDGET settings)."""
-        for preset in TABLE4_METHODS.values():
-            cfg = self.folder(preset, KT_SEED) / "config.json"
-            if cfg.is_file():
-                return json.loads(cfg.read_text())
-        return {}
+    def kt_configs(self):
+        """The config.json dicts of the existing Table 4 runs (seed KT_SEED), in Table 4's order: the
+        four KT runs share one teacher and one budget (KT_BUDGET settings)."""
+        cfgs = (self.folder(preset, KT_SEED) / "config.json" for preset in TABLE4_METHODS.values())
+        return [json.loads(cfg.read_text()) for cfg in cfgs if cfg.is_file()]
+
+    def kt_runs_teacher(self):
+        """The teacher file the existing KT runs name (the first that still exists), else None."""
+        paths = (Path(c["teacher"]) for c in self.kt_configs() if c.get("teacher"))
+        return next((p for p in paths if p.is_file()), None)
 
     def need(self, preset, seed, file):
         """folder(preset, seed)/file, trained first with --train; None (and listed) if missing. Runs
@@ -530,12 +532,8 @@ class Tables:
     def teacher(self):
         """The KT teacher: the one the KT runs used (their config.json 'teacher'), else the shipped
         position policy, else runs/position[-quick]-s123 (None and listed if missing)."""
-        for preset in KT_PRESETS:
-            cfg = self.folder(preset, KT_SEED) / "config.json"
-            path = json.loads(cfg.read_text()).get("teacher") if cfg.is_file() else None
-            if path and Path(path).is_file():
-                return Path(path)
-        return PRETRAINED if PRETRAINED.is_file() else self.need("position", KT_SEED, "checkpoint.pt")
+        teacher = self.kt_runs_teacher() or (PRETRAINED if PRETRAINED.is_file() else None)
+        return teacher or self.need("position", KT_SEED, "checkpoint.pt")
 
     def kt_results(self):
         """{Table 4 method: Pro episodes or None}; TEACHER = the position teacher fed the goal's xyz."""

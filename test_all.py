@@ -2752,6 +2752,7 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
 def test_evaluate_missing_kt_runs_copy_the_teacher_and_budget_of_an_existing_one(tmp_path):
     runs = tmp_path / "runs"
     teacher = tmp_path / "kt-teacher.pt"
+    teacher.write_bytes(b"a teacher file the ACTOR-CRITIC run below names")
     _evaluate_fake_run(runs, "pro-scratch-s123", [-1.0], epochs=2, task="pro",
                        config={"workers": 1, "physics": "fast", "teacher": None})
     t = evaluate.Tables(runs, progress=False)
