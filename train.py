@@ -458,12 +458,12 @@ def refill(w, cfg):
           "the current policy before the first update")
     clock, noise = Clock(), (cfg.noise_eps, cfg.random_eps)
     for _ in range(rounds):
-        if w.stop.requested():
+        if w.stop.requested():  # agreed by all workers (one all-reduce), so all leave in the same round
             return
         episodes, _ = rollout(w.env, w.agent, cfg.rollouts, w.T, True, noise, w.rng, clock)
         w.buffer.store(episodes)
         update_normalizer(w.agent, episodes, w.T, w.her_args, w.rng)
-    w.env_steps += rounds * cfg.rollouts * w.T * w.world
+        w.env_steps += cfg.rollouts * w.T * w.world  # per round, so a refill cut short counts its steps
     w.say(f"refilled: the buffers hold {w.buffer.n_episodes} episodes (worker {w.rank}) after "
           f"{time.perf_counter() - clock.start:.0f} s")
 
