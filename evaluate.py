@@ -742,46 +742,69 @@ def figure(t: Tables, which, out_dir="figures"):
 
 
 KT_WINDOW = 10  # epochs: the paper's KT claims are judged on the first and the last 10 epochs
+KT_SE = 2.0  # a claim "A above B" holds when the gap of the window means exceeds this many standard errors
+
+
+def _gap(a, b):
+    """Mean and standard error of a - b, paired by epoch over the same window: runs of one seed draw
+    the same test goals at an epoch (their curves rise and fall together), so the pairing removes
+    the goals' share of the spread."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    return float(np.nanmean(d)), float(np.nanstd(d, ddof=1) / np.sqrt(np.sum(np.isfinite(d))))
+
+
+def _above(a, others):
+    """'holds' if a is above every one of others by more than KT_SE standard errors, 'does not hold'
+    if one of them is above a by that much, else 'within noise'."""
+    gaps = [_gap(a, b) for b in others]
+    if all(d > KT_SE * se for d, se in gaps):
+        return "holds"
+    return "does not hold" if any(-d > KT_SE * se for d, se in gaps) else "within noise"
 
 
 def kt_verdicts(cols):
-    """The paper's four KT claims, each 'holds' / 'does not hold' with the numbers it was judged on:
-    means over the first / last KT_WINDOW epochs of the test episodes' xy success and rewards
+    """The paper's four KT claims, each 'holds' / 'does not hold' / 'within noise' (the gap is under
+    KT_SE standard errors, paired by epoch), with the numbers it was judged on: means
+    over the first / last KT_WINDOW epochs of the test episodes' xy success and rewards
     (reward_pos = r_xy + r_z, reward_ori = r_ori, reward_pose = both, per 90-step episode)."""
     missing = [m for m in TABLE4_METHODS if m not in cols]
     if missing:
         return [" Verdicts on the paper's claims: need all four runs (missing: " + ", ".join(missing) + ")."]
 
-    def m(method, column, part):
-        y = _column(cols[method], column, method)
-        return float(np.nanmean(y[:KT_WINDOW] if part == "first" else y[-KT_WINDOW:]))
+    def w(column, part):
+        return {k: np.asarray(_column(cols[k], column, k)[:KT_WINDOW] if part == "first"
+                              else _column(cols[k], column, k)[-KT_WINDOW:], float) for k in TABLE4_METHODS}
 
-    def claim(text, ok, numbers):
-        return f"  {'holds' if ok else 'does not hold':13s} {text}: {numbers}"
+    def others(vals, k):
+        return [v for j, v in vals.items() if j != k]
 
-    last = {k: m(k, "reward_pose", "last") for k in TABLE4_METHODS}
-    first_pos = {k: m(k, "reward_pos", "first") for k in TABLE4_METHODS}
-    first_xy = {k: m(k, "xy_success", "first") for k in TABLE4_METHODS}
-    last_ori = {k: m(k, "reward_ori", "last") for k in TABLE4_METHODS}
-    pose = ", ".join(f"{k} {v:,.1f}" for k, v in last.items())
-    scratch_xy = m("SCRATCH", "xy_success", "last")
-    return [f" Verdicts on the paper's claims (means over the first / last {KT_WINDOW} epochs):",
-            claim("SCRATCH completely fails (lowest last pose reward, last xy success < 0.05)",
-                  min(last, key=last.get) == "SCRATCH" and scratch_xy < 0.05,
-                  f"last pose reward {pose}; SCRATCH last xy success {scratch_xy:.2f}"),
+    def claim(text, verdict, numbers):
+        return f"  {verdict:13s} {text}: {numbers}"
+
+    def means(vals, fmt="{:,.1f}"):
+        return ", ".join(f"{k} {fmt.format(np.nanmean(v))}" for k, v in vals.items())
+
+    pose, pos, ori, xy = w("reward_pose", "last"), w("reward_pos", "first"), w("reward_ori", "last"), \
+        w("xy_success", "first")
+    scratch_xy = float(np.nanmean(w("xy_success", "last")["SCRATCH"]))
+    lowest = {k: -v for k, v in pose.items()}
+    fails = _above(lowest["SCRATCH"], others(lowest, "SCRATCH"))
+    fails = fails if scratch_xy < 0.05 else "does not hold"
+    return [f" Verdicts on the paper's claims (means over the first / last {KT_WINDOW} epochs; "
+            f"'within noise': a gap under {KT_SE:g} standard errors, paired by epoch):",
+            claim("SCRATCH completely fails (lowest last pose reward, last xy success < 0.05)", fails,
+                  f"last pose reward {means(pose)}; SCRATCH last xy success {scratch_xy:.2f}"),
             claim("ACTOR-CRITIC reaches positions from the beginning (highest first position reward)",
-                  max(first_pos, key=first_pos.get) == "ACTOR-CRITIC",
-                  "first position reward " + ", ".join(f"{k} {v:,.1f} (xy success {first_xy[k]:.2f})"
-                                                       for k, v in first_pos.items())),
+                  _above(pos["ACTOR-CRITIC"], others(pos, "ACTOR-CRITIC")),
+                  f"first position reward {means(pos)}; first xy success {means(xy, '{:.2f}')}"),
             claim("ACTOR-CRITIC learns orientation best (highest last orientation reward)",
-                  max(last_ori, key=last_ori.get) == "ACTOR-CRITIC",
-                  "last orientation reward " + ", ".join(f"{k} {v:,.1f}" for k, v in last_ori.items())),
-            claim("COLLECT beats SCRATCH (last pose reward)", last["COLLECT"] > last["SCRATCH"],
-                  f"COLLECT {last['COLLECT']:,.1f} vs SCRATCH {last['SCRATCH']:,.1f}"),
+                  _above(ori["ACTOR-CRITIC"], others(ori, "ACTOR-CRITIC")),
+                  f"last orientation reward {means(ori, '{:,.2f}')}"),
+            claim("COLLECT beats SCRATCH (last pose reward)", _above(pose["COLLECT"], [pose["SCRATCH"]]),
+                  f"last pose reward {means({k: pose[k] for k in ('COLLECT', 'SCRATCH')})}"),
             claim("ACTOR is the worst KT scheme (last pose reward below ACTOR-CRITIC's and COLLECT's)",
-                  last["ACTOR"] < min(last["ACTOR-CRITIC"], last["COLLECT"]),
-                  f"ACTOR {last['ACTOR']:,.1f}, ACTOR-CRITIC {last['ACTOR-CRITIC']:,.1f}, "
-                  f"COLLECT {last['COLLECT']:,.1f}")]
+                  _above(lowest["ACTOR"], [lowest["ACTOR-CRITIC"], lowest["COLLECT"]]),
+                  f"last pose reward {means({k: pose[k] for k in ('ACTOR', 'ACTOR-CRITIC', 'COLLECT')})}")]
 
 
 def learning_curve(run, out=None):

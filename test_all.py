@@ -167,7 +167,7 @@ evaluate.py
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
        test_evaluate_learning_curve_panels_from_progress
   the KT teacher: the one the KT runs used, else the shipped policy, else runs/position-s123
-  the KT figure: reward panels; the paper's four claims judged holds / does not, with the numbers
+  the KT figure: reward panels; the paper's four claims judged holds / does not / within noise
     -> test_evaluate_kt_figure_reward_panels_and_claim_verdicts
     -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
   the paper's numbers (paper_data.json) agree across its tables (each Avg row is its column's mean)
@@ -2726,7 +2726,8 @@ def _evaluate_kt_progress(folder, pos, ori, xy, epochs=25):
 def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
     """--figure kt draws reward_pos / reward_ori / reward_pose and judges the paper's four claims on
     the first / last 10 epochs: all hold on curves made to fit them; reordering two schemes makes
-    exactly the claims that depend on them fail; a missing run gives no verdicts."""
+    exactly the claims that depend on them fail; two equal curves are 'within noise'; a missing
+    run gives no verdicts."""
     runs = tmp_path / "runs"
     curves = {"pro-actor-critic": ((-40, -20), (-80, -40), 0.5), "pro-actor": ((-60, -50), (-85, -80), 0.2),
               "pro-collect": ((-70, -30), (-90, -50), 0.3), "pro-scratch": ((-150, -140), (-90, -89), 0.0)}
@@ -2744,6 +2745,15 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
     lines = [line for line in out.splitlines() if "hold" in line[:16]]
     assert [line.split(maxsplit=1)[0] for line in lines] == ["holds", "does", "does", "holds", "does"], out
+    _evaluate_kt_progress(runs / "pro-collect-s123", (-150, -140), (-90, -89), 0.0)  # COLLECT = SCRATCH
+    out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
+    lines = [line for line in out.splitlines() if line.startswith("  ") and "hold" in line[:16] or
+             line.startswith("  within")]
+    assert [line.split(maxsplit=1)[0] for line in lines] == ["within", "does", "does", "within", "does"], out
+    # hand cases: [1, 2, 3] has SD 1, so its SE against a constant is 1 / sqrt(3) = 0.577
+    assert evaluate._above(np.array([1.0, 2, 3]), [np.zeros(3)]) == "holds"  # gap 2 > 2 x 0.577
+    assert evaluate._above(np.array([1.0, 2, 3]), [np.full(3, 1.5)]) == "within noise"  # 0.5 < 1.15
+    assert evaluate._above(np.zeros(3), [np.array([1.0, 2, 3])]) == "does not hold"
     shutil.rmtree(runs / "pro-collect-s123")
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
     assert "need all four runs (missing: COLLECT)" in out and "holds" not in out
