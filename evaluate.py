@@ -772,8 +772,8 @@ def kt_verdicts(cols):
         return [" Verdicts on the paper's claims: need all four runs (missing: " + ", ".join(missing) + ")."]
 
     def w(column, part):
-        return {k: np.asarray(_column(cols[k], column, k)[:KT_WINDOW] if part == "first"
-                              else _column(cols[k], column, k)[-KT_WINDOW:], float) for k in TABLE4_METHODS}
+        window = slice(None, KT_WINDOW) if part == "first" else slice(-KT_WINDOW, None)
+        return {k: np.asarray(_column(cols[k], column, k), float)[window] for k in TABLE4_METHODS}
 
     def others(vals, k):
         return [v for j, v in vals.items() if j != k]

@@ -2747,8 +2747,7 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
     assert [line.split(maxsplit=1)[0] for line in lines] == ["holds", "does", "does", "holds", "does"], out
     _evaluate_kt_progress(runs / "pro-collect-s123", (-150, -140), (-90, -89), 0.0)  # COLLECT = SCRATCH
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
-    lines = [line for line in out.splitlines() if line.startswith("  ") and "hold" in line[:16] or
-             line.startswith("  within")]
+    lines = [line for line in out.splitlines() if line.startswith(("  holds", "  does", "  within"))]
     assert [line.split(maxsplit=1)[0] for line in lines] == ["within", "does", "does", "within", "does"], out
     # hand cases: [1, 2, 3] has SD 1, so its SE against a constant is 1 / sqrt(3) = 0.577
     assert evaluate._above(np.array([1.0, 2, 3]), [np.zeros(3)]) == "holds"  # gap 2 > 2 x 0.577
