@@ -1978,10 +1978,19 @@ def _train_no_space(*args, **kwargs):
     raise OSError(28, "No space left on device")
 
 
+def _train_abort_rank1_teardown(*args, **kwargs):
+    if os.environ.get("RANK") == "1":
+        os.abort()  # SIGABRT, as a C++ std::terminate in gloo's or the interpreter's teardown
+    return _train_destroy(*args, **kwargs)
+
+
+_train_destroy = torch.distributed.destroy_process_group
 if os.environ.get(_TRAIN_FAIL_WRITES) == "buffer":
     her.np.savez = _train_no_space
 elif os.environ.get(_TRAIN_FAIL_WRITES) == "checkpoint":
     ddpg.save_checkpoint = _train_no_space
+elif os.environ.get(_TRAIN_FAIL_WRITES) == "teardown":  # not a write: worker 1 aborts at its end
+    torch.distributed.destroy_process_group = _train_abort_rank1_teardown
 
 
 def _train_subprocess_env():
@@ -1995,7 +2004,8 @@ def _train_subprocess_env():
 
 def _train_run(tmp_path, *args, launcher=None, timeout=120, fail_writes=None):
     """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess.
-    fail_writes: 'buffer' or 'checkpoint' makes those writes raise OSError in the workers."""
+    fail_writes: 'buffer' or 'checkpoint' makes those writes raise OSError in the workers;
+    'teardown' makes worker 1 abort (SIGABRT) in destroy_process_group, after its run is saved."""
     env = _train_subprocess_env()
     if fail_writes:
         env[_TRAIN_FAIL_WRITES] = fail_writes
@@ -2285,6 +2295,23 @@ def test_train_worker_raising_stops_run(tmp_path):
     # the failure came after epoch 0 (70 steps per worker and epoch): its checkpoint is intact
     ck = _train_load(tmp_path / "boom" / "checkpoint.pt")
     assert ck["epoch"] == 0
+
+
+@pytest.mark.slow
+def test_train_worker_crash_after_its_run_is_saved_is_a_note_not_a_failure(tmp_path):
+    """A worker that dies in teardown (gloo's destroy_process_group, the interpreter's exit), after
+    its last epoch's checkpoint and buffers are saved, does not fail the run: exit 0, a note names
+    the worker and the signal, and the saved run resumes with every buffer."""
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--workers", "2", "--epochs", "1", "--name", "abrt",
+                   fail_writes="teardown")
+    assert r.returncode == 0, r.stderr
+    assert "worker 1 crashed (signal SIGABRT) while shutting down" in r.stderr, r.stderr
+    assert "worker 0 crashed" not in r.stderr
+    assert _train_load(tmp_path / "abrt" / "checkpoint.pt")["epoch"] == 0
+    r = _train_run(tmp_path, "--resume", str(tmp_path / "abrt"), "--epochs", "2")
+    assert r.returncode == 0, r.stderr
+    for rank in (0, 1):  # 3 cycles x 2 rollouts + 1 test episode per worker
+        assert f"worker {rank}: restored 7 episodes" in r.stdout, r.stdout
 
 
 @pytest.mark.slow

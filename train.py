@@ -961,11 +961,12 @@ def launch(cfg):
     os.environ.setdefault("MKL_NUM_THREADS", "1")
     ctx = mp.get_context("spawn")
     errors, stop_event = ctx.Queue(), ctx.Event()
+    done = [ctx.Event() for _ in range(cfg.workers)]  # set by a worker once its run is saved
     init = f"tcp://127.0.0.1:{_free_port()}"
     stop_at = deadline_from(cfg, time.time())
     procs = [ctx.Process(target=_worker_entry, name=f"worker{r}",
                          args=(r, cfg.workers, dataclasses.asdict(cfg), str(run_path), init, errors,
-                               os.getpid(), stop_event, stop_at))
+                               os.getpid(), stop_event, stop_at, done[r]))
              for r in range(cfg.workers)]
     for p in procs:
         p.start()
@@ -973,11 +974,11 @@ def launch(cfg):
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     try:
-        failure = _watch(procs, errors)
+        failure = _watch(procs, errors, done)
     except KeyboardInterrupt as e:
         stop_event.set()
         try:
-            failure = _watch(procs, errors, time.time() + STOP_GRACE_S)
+            failure = _watch(procs, errors, done, time.time() + STOP_GRACE_S)
         except KeyboardInterrupt:
             failure = "interrupted twice"
         if not failure:
@@ -997,13 +998,21 @@ STOP_GRACE_S = 30.0
 """Seconds the workers get to stop cleanly after SIGTERM / SIGINT (a cycle takes a few seconds)."""
 
 
-def _watch(procs, errors, until=None):
-    """Wait until all workers exit; returns None if all exited 0, else the failure's description."""
+def _watch(procs, errors, done, until=None):
+    """Wait until all workers exit; returns None if all finished, else the failure's description.
+
+    A worker that dies after it set its `done` event (its run is saved; only the teardown of gloo
+    and the interpreter was left) has finished: nothing is lost, and a note says so.
+    """
     while until is None or time.time() < until:
         codes = [p.exitcode for p in procs]
-        if all(c == 0 for c in codes):
+        failed = [r for r, c in enumerate(codes) if c not in (None, 0) and not done[r].is_set()]
+        if all(c is not None for c in codes) and not failed:
+            for r in (r for r, c in enumerate(codes) if c != 0):
+                sys.stderr.write(f"train.py: note: worker {r} crashed ({_how(codes[r])}) while "
+                                 "shutting down, after all it trained was saved; nothing is lost.\n")
             return None
-        if any(c not in (None, 0) for c in codes):
+        if failed:
             time.sleep(1.0)  # let the other workers' reports arrive, then pick the root cause
             return _root_cause(procs, errors)
         time.sleep(0.2)
@@ -1030,15 +1039,18 @@ def _root_cause(procs, errors):
         return f"worker {r} failed: {reports[r][2]}"
     for r, p in enumerate(procs):
         if p.exitcode not in (None, 0) and r not in reports:
-            code = p.exitcode
-            how = f"signal {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
-            return f"worker {r} died ({how})"
+            return f"worker {r} died ({_how(p.exitcode)})"
     silent = [r for r in range(len(procs)) if r not in reports]
     if silent:  # everyone who reported only timed out waiting: the silent worker hung
         return (f"worker {silent[0]} stopped responding (its peers timed out after --timeout "
                 f"seconds waiting for it)")
     r = min(reports, key=lambda k: reports[k][1])
     return f"worker {r} failed: {reports[r][2]}"
+
+
+def _how(exitcode):
+    """'signal SIGABRT' or 'exit code 3' for a process's exit code."""
+    return f"signal {signal.Signals(-exitcode).name}" if exitcode < 0 else f"exit code {exitcode}"
 
 
 def _stop(procs):
@@ -1061,8 +1073,9 @@ def _is_collective_error(e):
         s in text for s in ("gloo", "connection closed", "connection reset", "timed out", "broken pipe"))
 
 
-def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_pid, stop_event, stop_at):
-    """Spawned process: set up gloo, run the worker, report any failure to the parent."""
+def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_pid, stop_event, stop_at,
+                  done):
+    """Spawned process: set up gloo, run the worker, report any failure to the parent (or `done`)."""
     os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
                        "TRAIN_PARENT_PID": str(parent_pid)})
     try:
@@ -1070,6 +1083,7 @@ def _worker_entry(rank, world, cfg_dict, run_path, init_method, errors, parent_p
         dist.init_process_group("gloo", init_method=init_method, rank=rank, world_size=world,
                                 timeout=datetime.timedelta(seconds=cfg.timeout))
         worker(rank, world, cfg, Path(run_path), stop_event, stop_at)
+        done.set()
         dist.destroy_process_group()
     except BaseException as e:  # noqa: BLE001 - everything is reported to the parent
         errors.put((rank, time.time(), _is_collective_error(e), f"{type(e).__name__}: {e}",
