@@ -182,6 +182,7 @@ OBS_DIM = 41  # q, dq, torque (9 each), cube pose (7), its last change (7): auth
 # training start and domain randomization (authors' code)
 START_XY_SD, START_XY_MAX = 0.1, 0.1  # cube xy ~ clip(N(0, 0.1), +-0.1) m; yaw = 2 atan(N(0, 1))
 LIFT_HEIGHT = 0.055  # m: a cube centre above this (2.25 cm off the floor) counts as lifted (info['lifted'])
+AIRBORNE_CLEARANCE = 0.01  # m: a cube whose lowest corner is this far up is off the floor (info['airborne'])
 DR_CUBE_SCALE = (0.95, 1.025)  # cube width factor, per episode
 DR_PARAM_SCALE = (0.9, 1.1)  # factor on link masses and FINGER_DYNAMICS, per episode
 DR_LINK_MASSES = np.array([0.26, 0.25, 0.021])  # kg: upper, middle, lower link before the factor
@@ -277,6 +278,16 @@ def quat_angle(q_goal, q_actual):
     vy = gw * ay + aw * gy + gz * ax - gx * az
     vz = gw * az + aw * gz + gx * ay - gy * ax
     return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
+
+
+def lowest_corner_height(pos, quat, width=CUBE_WIDTH):
+    """Height (m) of a cube's lowest corner: z - (width / 2) (|R_zx| + |R_zy| + |R_zz|), with R_z. the
+    bottom row of the rotation matrix of quat (xyzw). A cube on a face is at 0, so is one tipped onto an
+    edge or a corner (its centre then at up to width sqrt(3) / 2 = 5.63 cm, above LIFT_HEIGHT)."""
+    x, y, z, w = (np.asarray(quat, dtype=np.float64)[..., i] for i in range(4))
+    n = x * x + y * y + z * z + w * w
+    row = np.abs(2 * (x * z - w * y)) + np.abs(2 * (y * z + w * x)) + np.abs(n - 2 * (x * x + y * y))
+    return np.asarray(pos, dtype=np.float64)[..., 2] - width / 2 * row / n
 
 
 def goal_reward(achieved_goal, desired_goal, settings):
@@ -490,7 +501,8 @@ class CubeTrajectoryEnv(gym.Env):
         The reward and the info errors compare the achieved goal after the action with the goal the
         action was chosen for. info: rrc_score (pro also rrc2020_score, pos_dev, ori_dev) summed over
         the substeps, is_success, pos_error / pos_success, xy_error / xy_success (what r_xy rewards),
-        ori_success (pro also ori_error), lifted (cube centre above LIFT_HEIGHT), r_pos (r_xy + r_z, Eq. 3-4,
+        ori_success (pro also ori_error), lifted (cube centre above LIFT_HEIGHT), airborne (its lowest
+        corner above AIRBORNE_CLEARANCE: off the floor, not tipped onto an edge), r_pos (r_xy + r_z, Eq. 3-4,
         whatever the training reward; pro also r_ori, Eq. 5), time_index. Episodes never terminate; they
         are truncated after max_steps.
         """
@@ -677,7 +689,9 @@ class CubeTrajectoryEnv(gym.Env):
         pos_ok, ori_ok = pos_err <= s.success_threshold, ori_err <= s.ori_threshold
         info = {"is_success": float(pos_ok and (ori_ok or self.goal_dim == 3)), "pos_error": pos_err,
                 "xy_error": xy_err, "xy_success": float(xy_err <= s.xy_threshold),  # what r_xy rewards
-                "lifted": float(ag[2] > LIFT_HEIGHT), "r_pos": float(position_reward(ag, goal, s))}
+                "lifted": float(ag[2] > LIFT_HEIGHT), "r_pos": float(position_reward(ag, goal, s)),
+                "airborne": float(lowest_corner_height(self._held[:3], self._held[3:],
+                                                       CUBE_WIDTH * self._cube_scale) > AIRBORNE_CLEARANCE)}
         if self.goal_dim == 7:
             info.update(ori_error=ori_err, r_ori=float(orientation_reward(ag, goal, s)))
         info.update(pos_success=float(pos_ok), ori_success=float(ori_ok))

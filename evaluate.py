@@ -100,7 +100,8 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     return out
 
 
-TRAIN_KEYS = ("success", "xy_success", "xy_error", "pos_error", "lifted_any", "lifted_last")
+TRAIN_KEYS = ("success", "xy_success", "xy_error", "pos_error", "lifted_any", "lifted_last", "airborne_any",
+              "airborne_last")
 """--protocol train: what one training-type test episode reports (the Figure 2 measure, plus lifting)."""
 TRAIN_STARTS = ("train", "rrc")  # --start: the noisy training start, or the RRC start (centre, yaw 0)
 
@@ -112,23 +113,26 @@ def run_train_episode(policy, task, *, seed=0, physics="official", start="train"
 
     Returns success / xy_success (3-D and xy success at the last step, as Figure 2), xy_error /
     pos_error (means over the steps), lifted_any / lifted_last (info['lifted']: the cube centre above
-    env.LIFT_HEIGHT at some step / at the last step) and score (summed RRC cost, Eq. 1).
+    env.LIFT_HEIGHT at some step / at the last step), airborne_any / airborne_last (info['airborne']:
+    its lowest corner above env.AIRBORNE_CLEARANCE, so a cube tipped onto an edge or corner does not
+    count) and score (summed RRC cost, Eq. 1).
     """
     e = env.make(task, physics=physics, noisy_reset=start == "train")
     obs, _ = e.reset(seed=seed)
-    score, xy, pos, lifted = 0.0, [], [], []
+    score, xy, pos, lifted, airborne = 0.0, [], [], [], []
     for _ in range(e.unwrapped.max_steps):
         obs, _, _, _, info = e.step(np.asarray(policy(obs), dtype=np.float32))
         score += info["rrc_score"]
         xy.append(info["xy_error"])
         pos.append(info["pos_error"])
         lifted.append(info["lifted"])
+        airborne.append(info["airborne"])
         if on_steps is not None:
             on_steps(1)
     e.close()
     return {"success": info["is_success"], "xy_success": info["xy_success"], "xy_error": float(np.mean(xy)),
             "pos_error": float(np.mean(pos)), "lifted_any": max(lifted), "lifted_last": lifted[-1],
-            "score": score, "steps": len(xy)}
+            "airborne_any": max(airborne), "airborne_last": airborne[-1], "score": score, "steps": len(xy)}
 
 
 class StuckHeuristic:
@@ -380,12 +384,15 @@ def evaluate_train_protocol(spec, task, s, args):
     print(f"Training-type test episodes of {describe(spec)}: task {task}, {physics}, {start}, "
           f"{len(results)} episodes of {s.agent_steps} steps (seed {s.seed}); mean +- SE")
     lift = f"cube centre above {env.LIFT_HEIGHT * 100:.1f} cm"
+    air = f"lowest corner above {env.AIRBORNE_CLEARANCE * 100:.1f} cm"
     for k, label, unit in (("success", "3-D success at the last step", ""),
                            ("xy_success", "xy success at the last step", ""),
                            ("xy_error", "xy error (mean over steps)", " m"),
                            ("pos_error", "3-D error (mean over steps)", " m"),
                            ("lifted_any", f"{lift} at some step", ""),
-                           ("lifted_last", f"{lift} at the last step", "")):
+                           ("lifted_last", f"{lift} at the last step", ""),
+                           ("airborne_any", f"{air} at some step", ""),
+                           ("airborne_last", f"{air} at the last step", "")):
         print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{unit}")
     if args.json:
         doc = {"policy": describe(spec), "task": task, "protocol": "train", "start": s.start, "seed": s.seed,

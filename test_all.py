@@ -61,6 +61,10 @@ env.py
     -> test_env_start_yaw_walk_is_the_authors_random_walk_and_the_default_is_fresh
   info['lifted']: the held cube pose above LIFT_HEIGHT
     -> test_env_lifted_flag_from_a_dropped_cube
+  lowest_corner_height: the lowest of the cube's 8 corners
+    -> test_env_lowest_corner_height_is_the_lowest_of_the_eight_corners
+  info['airborne']: lowest corner above AIRBORNE_CLEARANCE (a cube tipped onto a corner is not)
+    -> test_env_airborne_flag_counts_a_cube_off_the_floor_not_one_tipped_onto_a_corner
 
 her.py
   HER future strategy within goal windows (T_end = window * ceil((t+1)/window))
@@ -678,6 +682,46 @@ def test_env_lifted_flag_from_a_dropped_cube():
     lifted = [e.step(np.zeros(9, np.float32))[4]["lifted"] for _ in range(6)]
     assert lifted == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     assert env.CUBE_WIDTH / 2 < env.LIFT_HEIGHT < 0.056  # above the resting cube, below Pro's lowest goal
+
+
+def _corner_up_quat():
+    """xyzw of the rotation that turns the cube's body diagonal (1, 1, 1) / sqrt(3) onto world z."""
+    d = np.ones(3) / np.sqrt(3)
+    axis = np.cross(d, [0.0, 0.0, 1.0])
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.arccos(d[2])).as_quat()
+
+
+def test_env_lowest_corner_height_is_the_lowest_of_the_eight_corners():
+    """env.lowest_corner_height against the 8 corners rotated by scipy, for 200 random poses (also
+    unnormalised quaternions), and by hand: on a face z - w/2, on an edge z - w/sqrt(2), on a corner
+    z - w sqrt(3)/2."""
+    rng = np.random.default_rng(0)
+    w = env.CUBE_WIDTH
+    quats = Rotation.random(200, random_state=1).as_quat()
+    pos = rng.uniform([-0.1, -0.1, 0.03], [0.1, 0.1, 0.12], (200, 3))
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * w / 2
+    want = np.array([p[2] + Rotation.from_quat(q).apply(corners)[:, 2].min() for p, q in zip(pos, quats)])
+    np.testing.assert_allclose(env.lowest_corner_height(pos, quats), want, atol=1e-12)
+    np.testing.assert_allclose(env.lowest_corner_height(pos, 3.0 * quats), want, atol=1e-12)
+    edge = Rotation.from_euler("x", 45, degrees=True).as_quat()
+    for q, drop in (((0, 0, 0, 1), w / 2), (edge, w / np.sqrt(2)), (_corner_up_quat(), w * np.sqrt(3) / 2)):
+        assert env.lowest_corner_height((0.0, 0.0, 0.1), q) == pytest.approx(0.1 - drop, abs=1e-12)
+
+
+def test_env_airborne_flag_counts_a_cube_off_the_floor_not_one_tipped_onto_a_corner():
+    """info['airborne']: the held pose's lowest corner above env.AIRBORNE_CLEARANCE. A cube stood on
+    a corner (centre at w sqrt(3)/2 = 5.63 cm) is 'lifted' by the centre test but not airborne; a
+    cube released flat at 8 cm is both at t = 0 and neither once it rests."""
+    w = env.CUBE_WIDTH
+    e = env.make("position", physics="fast", episode_steps=2)
+    e.reset(seed=0, options={"cube_pose": ((0.0, 0.0, w * np.sqrt(3) / 2 + 1e-4), _corner_up_quat())})
+    info = e.step(np.zeros(9, np.float32))[4]  # the t = 0 camera frame: the pose as placed
+    assert (info["lifted"], info["airborne"]) == (1.0, 0.0)
+    e = env.make("position", physics="fast", episode_steps=6)
+    e.reset(seed=0, options={"cube_pose": ((0.0, 0.0, 0.08), (0.0, 0.0, 0.0, 1.0))})
+    airborne = [e.step(np.zeros(9, np.float32))[4]["airborne"] for _ in range(6)]
+    assert airborne == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert 0.0 < env.AIRBORNE_CLEARANCE < env.LIFT_HEIGHT - w / 2
 
 
 def test_env_uniform_goal_duration_schedule():
@@ -2230,6 +2274,7 @@ def test_train_rollout_lift_metrics_from_a_dropped_cube():
         e = wrap(env.make("position", physics="fast", episode_steps=4))
         _, st = train.rollout(e, zero, 2, 4, False, (0.0, 0.0), np.random.default_rng(0), train.Clock())
         assert (list(st["lifted_any"]), list(st["lifted_last"])) == ([want[0]] * 2, [want[1]] * 2)
+        assert (list(st["airborne_any"]), list(st["airborne_last"])) == ([want[0]] * 2, [want[1]] * 2)
 
 
 def test_train_rollout_reward_terms_are_eq_3_to_5_summed_over_the_episode():
@@ -2579,7 +2624,7 @@ def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, st
         assert ep["xy_error"] == pytest.approx(np.linalg.norm(d[:, :2], axis=1).mean(), abs=1e-4)
         assert ep["pos_error"] == pytest.approx(np.linalg.norm(d, axis=1).mean(), abs=1e-3)  # z settles
         assert ep["success"] == float(np.linalg.norm(d[-1]) <= 0.02) and ep["steps"] == 90
-        assert ep["lifted_any"] == ep["lifted_last"] == 0.0
+        assert ep["lifted_any"] == ep["lifted_last"] == ep["airborne_any"] == ep["airborne_last"] == 0.0
     out = tmp_path / "train.json"
     args = ["--policy", "zero", "--protocol", "train", "--start", start, "--episodes", "3", "--seed", "2",
             "--workers", "1", "--physics", "fast", "--json", str(out)]

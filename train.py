@@ -268,7 +268,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
     actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success
     / xy_success (xy error <= xy_threshold, what r_xy of Eq. 3 rewards), mean pos_error / xy_error /
     ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards), lifted_any /
-    lifted_last: info['lifted'] (cube env) at any step / at the last step, reward_pos / reward_ori /
+    lifted_last, airborne_any / airborne_last: info['lifted'], info['airborne'] (cube env) at any step
+    / at the last step, reward_pos / reward_ori /
     reward_pose: the episode's sum of info['r_pos'] (r_xy + r_z), of info['r_ori'] (pro), of both.
     With a KT `teacher`, episodes where teacher_mask[i] are driven by it (greedily if det_mask[i]).
     Seconds spent stepping the env and choosing actions go to clock(parts[0]) and clock(parts[1]).
@@ -284,7 +285,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
             o, _ = env.reset()
         policy = teacher if teacher is not None and teacher_mask[i] else agent
         greedy = not explore or (policy is teacher and det_mask[i])
-        score, errors, lifted, terms = 0.0, {k: [] for k in ERROR_KEYS}, [], np.zeros(2)
+        score, errors, terms = 0.0, {k: [] for k in ERROR_KEYS}, np.zeros(2)
+        flags = {k: [] for k in LIFT_FLAGS}
         for t in range(T):
             ep["obs"][i, t], ep["ag"][i, t], ep["g"][i, t] = (o["observation"], o["achieved_goal"],
                                                               o["desired_goal"])
@@ -297,7 +299,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
             score += float(info.get("rrc_score", r))
             for k in ERROR_KEYS:
                 errors[k].append(info.get(k, np.nan))
-            lifted.append(info.get("lifted", np.nan))
+            for k in LIFT_FLAGS:
+                flags[k].append(info.get(k, np.nan))
             terms += (info.get("r_pos", np.nan), info.get("r_ori", np.nan))
             if terminated or (truncated and t < T - 1):
                 raise RuntimeError(f"the env ended its episode at step {t + 1} of {T}; train.py "
@@ -308,7 +311,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
         for k in ERROR_KEYS:
             stats[k][i] = np.mean(errors[k])
         stats["score"][i] = score
-        stats["lifted_any"][i], stats["lifted_last"][i] = max(lifted), lifted[-1]
+        for k in LIFT_FLAGS:
+            stats[f"{k}_any"][i], stats[f"{k}_last"][i] = max(flags[k]), flags[k][-1]
         stats["reward_pos"][i], stats["reward_ori"][i], stats["reward_pose"][i] = *terms, terms.sum()
     if teacher is not None:
         stats["teacher"] = np.asarray(teacher_mask, dtype=float)
@@ -318,7 +322,9 @@ SUCCESS_KEYS = ("is_success", "pos_success", "ori_success", "xy_success")  # inf
 
 ERROR_KEYS = ("pos_error", "xy_error", "ori_error")  # info errors, averaged over an episode's steps
 
-LIFT_KEYS = ("lifted_any", "lifted_last")  # info['lifted'] at any step / at the last step
+LIFT_FLAGS = ("lifted", "airborne")  # info flags of the cube off the floor (env.CubeTrajectoryEnv.step)
+
+LIFT_KEYS = tuple(f"{k}_{when}" for k in LIFT_FLAGS for when in ("any", "last"))  # at any / the last step
 
 REWARD_KEYS = ("reward_pos", "reward_ori", "reward_pose")  # per-episode sums of the paper's reward terms
 
