@@ -281,9 +281,9 @@ def quat_angle(q_goal, q_actual):
 
 
 def lowest_corner_height(pos, quat, width=CUBE_WIDTH):
-    """Height (m) of a cube's lowest corner: z - (width / 2) (|R_zx| + |R_zy| + |R_zz|), with R_z. the
-    bottom row of the rotation matrix of quat (xyzw). A cube on a face is at 0, so is one tipped onto an
-    edge or a corner (its centre then at up to width sqrt(3) / 2 = 5.63 cm, above LIFT_HEIGHT)."""
+    """Height (m) of a cube's lowest corner: z - (width / 2) (|R_zx| + |R_zy| + |R_zz|), where R_zx, R_zy,
+    R_zz is the bottom row of the rotation matrix of quat (xyzw). A cube resting on a face is at 0, and
+    so is one tipped onto an edge or a corner (its centre then up to width sqrt(3) / 2 = 5.63 cm high)."""
     x, y, z, w = (np.asarray(quat, dtype=np.float64)[..., i] for i in range(4))
     n = x * x + y * y + z * z + w * w
     row = np.abs(2 * (x * z - w * y)) + np.abs(2 * (y * z + w * x)) + np.abs(n - 2 * (x * x + y * y))
