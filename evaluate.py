@@ -415,7 +415,7 @@ RAW_KINDS = {"DR": ("dr-scratch", "trained with DR from scratch"),
 TABLE4_METHODS = {"ACTOR-CRITIC": "pro-actor-critic", "ACTOR": "pro-actor", "COLLECT": "pro-collect",
                   "SCRATCH": "pro-scratch"}
 KT_PRESETS = ("pro-actor-critic", "pro-actor", "pro-collect")  # the runs that need a teacher
-KT_BUDGET = ("workers", "physics", "epochs")  # settings a missing KT run copies from an existing one
+KT_BUDGET = ("workers", "agents", "physics", "epochs")  # what a missing KT run copies from an existing one
 FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers), panels, runs, seeds
     "2": ("figure2", "Figure 2: success rate (final goal achieved) vs env steps, mean over seeds.",
           ("(i) converges fastest and most stably; (ii) and (iii) slower; (iv) r_dis with HER very slow; "
@@ -472,6 +472,7 @@ class Tables:
         if preset not in TABLE4_METHODS.values():
             return cmd
         sibling = next(iter(self.kt_configs()), {})  # a KT run exists: the others get its budget
+        sibling = {"agents": 0, **sibling} if sibling else {}  # runs before --agents: one agent per worker
         cmd += [f for k in KT_BUDGET if k in sibling for f in (f"--{k.replace('_', '-')}", str(sibling[k]))]
         teacher = self.kt_runs_teacher() or (PRETRAINED if PRETRAINED.is_file()
                                              else self.folder("position", KT_SEED) / "checkpoint.pt")

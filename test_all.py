@@ -186,6 +186,9 @@ README
     -> test_readme_every_command_names_existing_paths_and_parses
   our commands print no third-party import banners (pybullet build time, gym's notice)
     -> test_readme_commands_print_no_third_party_banners
+  .ci/run runs the README's two set-up commands and installs nothing else; the test command's tools
+  are pinned in requirements.txt
+    -> test_ci_runs_the_readme_set_up_commands_and_installs_nothing_else
 """
 
 import copy
@@ -195,6 +198,7 @@ import json
 import math
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -2061,7 +2065,7 @@ def _train_run(tmp_path, *args, launcher=None, timeout=120, fail_writes=None):
 
 _TRAIN_TINY = ["--env-id", "TrainPoint-v0", "--env-module", __name__, "--cycles", "3", "--batches",
                "4", "--rollouts", "2", "--test-rollouts", "1", "--batch-size", "32", "--buffer-size",
-               "5000"]
+               "5000", "--agents", "0"]  # one agent per worker: the settings are per worker
 
 
 def _train_load(path):
@@ -2126,6 +2130,96 @@ def test_train_torchrun_grads_sync_identical(tmp_path):
     _train_assert_same_agent(_train_load(run / "worker0.pt"), _train_load(run / "worker1.pt"))
     rows = _train_progress(run)
     assert int(rows[0]["env_steps"]) == (3 * 2 + 1) * _TRAIN_T * 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_train_agents_8_data_flow_counted_on_1_and_2_workers(tmp_path, workers):
+    """--agents 8 (per agent: 2 rollouts, batch 32, 1 test episode, 5000 transitions) on 1 and on 2
+    workers: per cycle 16 exploration episodes stored in all, each update one Adam step on 256
+    samples in all, 8 test episodes per epoch, 40,000 transitions of replay in all. Counted in the
+    run: progress.csv's columns (from the batches and episodes), the episodes in the stored buffer
+    files and their capacity, and the Adam step count (one per update, not one per agent)."""
+    r = _train_run(tmp_path, *_TRAIN_TINY, "--agents", "8", "--workers", str(workers), "--epochs", "1",
+                   "--name", "a8", "--save-worker-states")
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "a8"
+    row = _train_progress(run)[0]
+    cycles, batches = 3, 4
+    assert float(row["episodes_per_cycle"]) == 8 * 2
+    assert float(row["samples_per_update"]) == 8 * 32
+    assert float(row["test_episodes"]) == 8 * 1
+    assert float(row["buffer_capacity"]) == 8 * 5000
+    assert int(row["env_steps"]) == (cycles * 16 + 8) * _TRAIN_T
+    stored = capacity = 0
+    for rank in range(workers):
+        folder = run / "buffers" / f"worker{rank}"
+        capacity += json.loads((folder / "meta.json").read_text())["capacity"] * _TRAIN_T
+        for f in folder.glob("*.npz"):
+            with np.load(f) as z:
+                stored += len(z["slots"])
+    assert stored == cycles * 16 + 8 and capacity == 8 * 5000
+    ck = _train_load(run / "worker0.pt")
+    assert all(int(s["step"]) == cycles * batches for s in ck["actor_optim"]["state"].values())
+    assert json.loads((run / "config.json").read_text())["agents"] == 8
+    if workers == 2:
+        _train_assert_same_agent(ck, _train_load(run / "worker1.pt"))
+
+
+def test_train_agents_refused_when_the_workers_do_not_divide_them_or_sync_is_params(capsys):
+    for args, words in ((["--agents", "8", "--workers", "3"], ("--agents 8", "3 workers")),
+                        (["--agents", "8", "--sync", "params"], ("--sync grads",)),
+                        (["--agents", "-1"], ("--agents must be >= 0",))):
+        assert train.main(args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and all(w in err[0] for w in words), err
+    # every preset runs the paper's 8 agents, on the most cores that divide 8; --agents 0 as before
+    for name in train.PRESETS:
+        cfg = train.parse_config(["--preset", name, "--init-from", "pretrained/position.pt"]
+                                 if name == "dr-tune" else ["--preset", name, "--teacher",
+                                                            "pretrained/position.pt"]
+                                 if name.startswith("pro-") and name != "pro-scratch" else ["--preset", name])
+        assert (cfg.agents, cfg.sync) == (8, "grads") and 8 % cfg.workers == 0, name
+        assert cfg.workers == max(d for d in (1, 2, 4, 8) if d <= (os.cpu_count() or 1))
+    cfg = train.parse_config(["--agents", "0"])
+    assert (cfg.agents, cfg.sync, cfg.workers) == (0, "params", os.cpu_count())
+    assert train.data_flow(train.parse_config([]), 2) == (8, 1024, 40, 4_000_000)  # the issue's numbers
+
+
+def _agents_step_worker(rank, world, init_file, out_dir):
+    """One of `world` gloo workers: rank's share of a fixed batch, one --sync grads update."""
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        agent = _ddpg_agent(seed=0, sync="grads")
+        batch = _ddpg_batch(np.random.default_rng(7), B=128)
+        batch["g_next"] = batch["g"]
+        share = len(batch["r"]) // world
+        agent.update({k: v[rank * share:(rank + 1) * share] for k, v in batch.items()})
+        np.save(os.path.join(out_dir, f"rank{rank}.npy"), ddpg.parameters_fingerprint(agent))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_train_agents_same_adam_step_on_1_and_on_2_workers(tmp_path):
+    """N agents' samples on 1 worker (one batch of all of them) and split over 2 workers (half each,
+    gradients averaged) take the same Adam step; control: half the samples alone step elsewhere."""
+    mp.start_processes(_agents_step_worker, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2,
+                       join=True, start_method="spawn")
+    two = [np.load(tmp_path / f"rank{r}.npy") for r in (0, 1)]
+    np.testing.assert_array_equal(two[0], two[1])
+    batch = _ddpg_batch(np.random.default_rng(7), B=128)
+    batch["g_next"] = batch["g"]
+    one, half = _ddpg_agent(seed=0, sync="grads"), _ddpg_agent(seed=0, sync="grads")
+    start = ddpg.parameters_fingerprint(one)
+    one.update(batch)
+    half.update({k: v[:64] for k, v in batch.items()})
+    step = ddpg.parameters_fingerprint(one) - start
+    np.testing.assert_allclose(two[0] - start, step, rtol=1e-4, atol=1e-6)
+    assert np.abs(ddpg.parameters_fingerprint(half) - start - step).max() > 1e-4
 
 
 @pytest.mark.slow
@@ -2302,7 +2396,7 @@ def test_train_start_yaw_walk_goes_on_after_resume_and_progress_has_lift_columns
     """--start-yaw-walk: the walk's z is saved with each checkpoint and restored on --resume (set
     to 1e6 in the checkpoint, it is 1e6 +- a few N(0, 1) steps one short epoch later)."""
     short = ["--quick", "--physics", "fast", "--workers", "1", "--cycles", "1", "--batches", "1",
-             "--rollouts", "1", "--test-rollouts", "1"]
+             "--rollouts", "1", "--test-rollouts", "1", "--agents", "0"]
     r = _train_run(tmp_path, *short, "--epochs", "1", "--start-yaw-walk", "--name", "yaw", timeout=300)
     assert r.returncode == 0, r.stderr
     run = tmp_path / "yaw"
@@ -2428,7 +2522,7 @@ def test_train_presets_listed_and_quick_shrinks():
 @pytest.mark.slow
 def test_train_real_envs_position_then_pro_collect(tmp_path):
     small = ["--workers", "1", "--epochs", "1", "--cycles", "1", "--rollouts", "1", "--batches", "2",
-             "--test-rollouts", "1", "--batch-size", "32", "--buffer-size", "10000"]
+             "--test-rollouts", "1", "--batch-size", "32", "--buffer-size", "10000", "--agents", "0"]
     r = _train_run(tmp_path, *small, "--name", "pos", timeout=300)
     assert r.returncode == 0, r.stderr
     ck = _train_load(tmp_path / "pos" / "checkpoint.pt")
@@ -2840,13 +2934,15 @@ def test_evaluate_missing_kt_runs_copy_the_teacher_and_budget_of_an_existing_one
     resume = ["python", "train.py", "--resume", str(runs / "pro-scratch-s123")]
     assert t.train_command("pro-scratch", 123) == resume
     # the scratch run names no teacher: the shipped policy teaches, with the scratch run's budget
-    assert t.train_command("pro-actor", 123)[-8:] == ["--workers", "1", "--physics", "fast", "--epochs", "2",
-                                                      "--teacher", evaluate.rel(evaluate.PRETRAINED)]
+    # (a run made before --agents had one agent per worker: --agents 0)
+    assert t.train_command("pro-actor", 123)[-10:] == ["--workers", "1", "--agents", "0", "--physics", "fast",
+                                                       "--epochs", "2", "--teacher",
+                                                       evaluate.rel(evaluate.PRETRAINED)]
     _evaluate_fake_run(runs, "pro-actor-critic-s123", [-1.0], epochs=40, task="pro",
-                       config={"workers": 1, "physics": "fast", "teacher": str(teacher)})
+                       config={"workers": 1, "agents": 8, "physics": "fast", "teacher": str(teacher)})
     # the first existing run in Table 4's order (ACTOR-CRITIC) sets teacher and budget
-    assert t.train_command("pro-collect", 123)[-8:] == ["--workers", "1", "--physics", "fast",
-                                                        "--epochs", "40", "--teacher", str(teacher)]
+    assert t.train_command("pro-collect", 123)[-10:] == ["--workers", "1", "--agents", "8", "--physics",
+                                                         "fast", "--epochs", "40", "--teacher", str(teacher)]
     assert "--teacher" not in t.train_command("position", 0)
     assert "--epochs" not in t.train_command("fig2-ii", 0)
 
@@ -2972,6 +3068,36 @@ def test_readme_every_command_names_existing_paths_and_parses(monkeypatch):
                 if e.code == 0 and "--help" in args:  # argparse printed the help: it parsed
                     raise _Parsed(None) from None
                 raise AssertionError(f"README command does not parse (exit {e.code}): {line}") from None
+
+
+def _readme_setup_command(name):
+    """The one command in the fenced block after <!-- setup:NAME --> in the README."""
+    text = (Path(__file__).resolve().parent / "README.md").read_text()
+    block = text.split(f"<!-- setup:{name} -->", 1)[1].split("```")[1]
+    lines = [ln for ln in block.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    return lines[0].strip()
+
+
+def test_ci_runs_the_readme_set_up_commands_and_installs_nothing_else():
+    """.ci/run installs nothing beyond pip itself and the README's install command (so CI fails
+    whenever a newcomer would), and every tool the README's test command calls is pinned in
+    requirements.txt, which the install command installs."""
+    root = Path(__file__).resolve().parent
+    install, test = _readme_setup_command("install"), _readme_setup_command("test")
+    assert install.startswith("pip install -r requirements.txt")
+    ci = [ln.split("#")[0].strip() for ln in (root / ".ci" / "run").read_text().splitlines()]
+    installs = [ln for ln in ci if re.search(r"\b(pip|apt|apt-get|uv|conda)\b.*\binstall\b", ln)]
+    assert installs == ["pip install --quiet --upgrade pip"], installs
+    assert any("$install_cmd" in ln for ln in ci) and any("$test_cmd" in ln for ln in ci)
+    pinned = {ln.split("==")[0].strip().lower() for ln in (root / "requirements.txt").read_text().splitlines()
+              if "==" in ln and not ln.lstrip().startswith("#")}
+    tools = set()
+    for part in test.split("&&"):
+        words = part.split()
+        tools.add(words[2] if words[:2] == ["python", "-m"] else words[0])
+    tools.discard("python")
+    assert tools == {"ruff", "pytest"} and tools <= pinned, (tools, pinned)
 
 
 @pytest.mark.slow

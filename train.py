@@ -44,13 +44,13 @@ Usage (one machine; train.py spawns the workers itself, default one per CPU core
     python train.py --preset dr-tune --init-from pretrained/position.pt
     python train.py --preset pro-collect --teacher pretrained/position.pt
     python train.py --env-id FetchReach-v4 --env-module gymnasium_robotics
-    python train.py --benchmark                       # env steps/s for 1 and 2 workers
+    python train.py --benchmark                       # env steps/s: 8 agents as 2 and 8 workers, 2 agents
 
 Several machines (every node runs the same command; --run-dir must be a shared folder, or only node
 0's run dir gets the files):
 
-    torchrun --nnodes 2 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST0:29500 \\
-        train.py --preset position --run-dir /shared/runs --name position-16w
+    torchrun --nnodes 2 --nproc-per-node 4 --rdzv-backend c10d --rdzv-endpoint HOST0:29500 \\
+        train.py --preset position --run-dir /shared/runs --name position-8w
 
 Under torchrun (RANK / WORLD_SIZE set) --workers is ignored: the world is torchrun's.
 """
@@ -108,7 +108,11 @@ class Config:
     run_dir: str = arg("runs", "folder that holds the runs")
     seed: int = arg(123, "base seed; worker `rank` uses seed + rank for python, numpy, torch and its env ")
     workers: int = arg(os.cpu_count() or 1, "number of worker processes on this machine (default: one per CPU"
-                                            " core; ignored by torchrun)")
+                                            " core; with --agents N the most cores that divide N; ignored "
+                                            "by torchrun)")
+    agents: int = arg(0, "the paper's N agents on any number of workers: --rollouts, --batch-size, "
+                         "--test-rollouts and --buffer-size are per agent and split over the workers, one "
+                         "Adam step on all N x batch samples (--sync grads); 0: one agent per worker")
     task: str = arg("position", "cube task: 'position' (Move Cube on Trajectory) or 'pro' (Move Cube on "
                                 "Trajectory Pro)")
     reward: str = arg("paper", "reward variant of Figure 2: 'paper' (r_xy + r_z, HER on xy), 'xyz_z', "
@@ -179,9 +183,12 @@ class Config:
     tensorboard: bool = arg(True, "write TensorBoard event files into the run folder")
     save_worker_states: bool = arg(False, "(testing) every worker also writes worker<rank>.pt at the end, to "
                                           "check that they agree")
-    benchmark: bool = arg(False, "measure env steps/s (1 and 2 workers) and the learner's share of epoch "
-                                 "time, print JSON")
+    benchmark: bool = arg(False, "measure env steps/s side by side (--agents N: as the workers and as N "
+                                 "workers, and 2 agents on 2 workers; --agents 0: 1 and 2 workers); JSON")
 
+
+PAPER_AGENTS = 8
+"""The paper's agent count ("Train, test, and evaluate": 8 agents in parallel): every preset's --agents."""
 
 # name -> (description, overrides). The Figure 2 variants follow the paper's caption, (i)-(vi).
 PRESETS = {
@@ -204,6 +211,8 @@ PRESETS = {
     "pro-scratch": ("Pro task from scratch (KT baseline; early-noise schedule), 500 epochs",
                     {"task": "pro", "kt": "scratch", "epochs": 500}),
 }
+for _, _overrides in PRESETS.values():
+    _overrides.setdefault("agents", PAPER_AGENTS)
 
 
 QUICK = {"epochs": 2, "cycles": 5, "batches": 10, "test_rollouts": 2, "buffer_size": 100_000}
@@ -226,15 +235,15 @@ def worker(rank, world, cfg, run_path, stop_event=None, stop_at=None):
     """One worker's training run (paper, "Learning algorithm"); every worker runs this same loop."""
     torch.set_num_threads(1)
     w = setup_worker(rank, world, cfg, run_path, StopFlag(stop_at, stop_event))
-    env, agent, buffer, rng, T, her_args = w.env, w.agent, w.buffer, w.rng, w.T, w.her_args
+    env, agent, buffer, rng, T, her_args, flow = w.env, w.agent, w.buffer, w.rng, w.T, w.her_args, w.flow
     for epoch in range(w.start_epoch, cfg.epochs):
         clock, losses, explore = Clock(), [], []
         noise = w.kt.exploration_noise(epoch, cfg) if cfg.kt else (cfg.noise_eps, cfg.random_eps)
         for cycle in range(cfg.cycles):
             if w.stop.requested():
                 return w.finish(stopped_at=(epoch, cycle))
-            tmask, dmask = w.kt.teacher_episodes(epoch, cfg.rollouts, rng) if w.teacher else (None, None)
-            episodes, st = rollout(env, agent, cfg.rollouts, T, True, noise, rng, clock, w.teacher,
+            tmask, dmask = w.kt.teacher_episodes(epoch, flow.rollouts, rng) if w.teacher else (None, None)
+            episodes, st = rollout(env, agent, flow.rollouts, T, True, noise, rng, clock, w.teacher,
                                    tmask, dmask)
             explore.append(st)
             with clock("normalizer"):
@@ -242,14 +251,14 @@ def worker(rank, world, cfg, run_path, stop_event=None, stop_at=None):
                 update_normalizer(agent, episodes, T, her_args, rng)
             for _ in range(cfg.batches):
                 with clock("sample"):
-                    batch = buffer.sample(cfg.batch_size, rng=rng, **her_args)
+                    batch = buffer.sample(flow.batch_size, rng=rng, **her_args)
                 with clock("update"):
-                    losses.append(agent.update(batch))
+                    losses.append({**agent.update(batch), "samples": len(batch["r"])})
             agent.soft_update()
             w.show_cycle(epoch, cycle, clock)
         test = None
-        if cfg.test_rollouts:  # deterministic episodes, also stored and normalized (paper's 90/10)
-            episodes, test = rollout(env, agent, cfg.test_rollouts, T, False, noise, rng, clock,
+        if flow.test_rollouts:  # deterministic episodes, also stored and normalized (paper's 90/10)
+            episodes, test = rollout(env, agent, flow.test_rollouts, T, False, noise, rng, clock,
                                      parts=("test", "test"))
             with clock("normalizer"):
                 buffer.store(episodes)
@@ -348,17 +357,18 @@ class Worker:
         self.env = make_env(cfg)
         self.T = episode_length(self.env)
         self.agent, self.dims = make_agent(cfg, self.env)
+        self.flow = data_flow(cfg, world)
         mask, window = her.env_her_params(self.env, self.T)
         self.her_args = {"future_p": cfg.future_p, "relabel_mask": mask, "goal_window": window,
                          "reward_fn": self.env.unwrapped.compute_reward}
-        self.buffer = her.ReplayBuffer(self.T, *self.dims[:3], size=cfg.buffer_size, rng=self.rng)
+        self.buffer = her.ReplayBuffer(self.T, *self.dims[:3], size=self.flow.buffer_size, rng=self.rng)
         self.buffer_dir = run_path / "buffers" / f"worker{rank}"
         self.buffer_meta = her.buffer_meta(self.buffer, task=cfg.env_id or cfg.task)
         self.stop = stop
         self.ckpt_path = run_path / "checkpoint.pt"
         self.start_epoch, self.env_steps, self.best = 0, 0, -math.inf
         self.teacher = self.kt = None
-        self.steps_per_epoch = (cfg.cycles * cfg.rollouts + cfg.test_rollouts) * self.T * world
+        self.steps_per_epoch = (cfg.cycles * self.flow.rollouts + self.flow.test_rollouts) * self.T * world
         self.parent_pid = int(os.environ.get("TRAIN_PARENT_PID", "0"))  # set by launch(), not torchrun
         self.log = None
 
@@ -372,7 +382,7 @@ class Worker:
         if self.parent_pid and os.getppid() != self.parent_pid:
             raise RuntimeError("the launching train.py process is gone; stopping this worker.")
         if self.log:
-            done = (cycle + 1) * self.cfg.rollouts * self.T * self.world
+            done = (cycle + 1) * self.flow.rollouts * self.T * self.world
             self.log.pbar.update(1)
             self.log.pbar.set_postfix_str(f"epoch {epoch} env steps {self.env_steps + done:,} "
                                           f"({done / (time.perf_counter() - clock.start):.0f}/s)")
@@ -380,6 +390,7 @@ class Worker:
     def end_epoch(self, epoch, clock, losses, explore, test, noise):
         """Average the epoch's metrics over workers, save buffer and checkpoint, write progress."""
         local = epoch_metrics(losses, explore, test, noise, epoch)
+        local.update(flow_counts(losses, explore, test, self.buffer.capacity * self.T))
         with clock("buffer"):
             try:
                 mb = her.save_buffer(self.buffer, self.buffer_dir, epoch, self.buffer_meta)
@@ -392,6 +403,8 @@ class Worker:
         local["time_learn"] = sum(clock.seconds[k] for k in ("normalizer", "sample", "update"))
         local.update({"time_epoch": time.perf_counter() - clock.start, "buffer_mb": mb})
         metrics = all_mean(local)
+        for k in FLOW_COUNTS:  # per worker -> in all (every worker reports them)
+            metrics[k] *= self.world
         self.env_steps += self.steps_per_epoch
         self.stop.last_epoch_s = metrics["time_epoch"]
         states = [None] * self.world
@@ -457,21 +470,62 @@ def refill(w, cfg):
     want = min(cfg.refill_episodes, w.buffer.capacity)
     short = torch.tensor([float(max(0, want - w.buffer.n_episodes))])
     dist.all_reduce(short, op=dist.ReduceOp.MAX)  # every worker runs the same number of rounds
-    rounds = math.ceil(short.item() / cfg.rollouts)
+    rounds = math.ceil(short.item() / w.flow.rollouts)
     if not rounds:
         return
-    w.say(f"refilling the replay buffers: {rounds * cfg.rollouts} exploration episodes per worker with "
+    w.say(f"refilling the replay buffers: {rounds * w.flow.rollouts} exploration episodes per worker with "
           "the current policy before the first update")
     clock, noise = Clock(), (cfg.noise_eps, cfg.random_eps)
     for _ in range(rounds):
         if w.stop.requested():  # agreed by all workers (one all-reduce), so all leave in the same round
             return
-        episodes, _ = rollout(w.env, w.agent, cfg.rollouts, w.T, True, noise, w.rng, clock)
+        episodes, _ = rollout(w.env, w.agent, w.flow.rollouts, w.T, True, noise, w.rng, clock)
         w.buffer.store(episodes)
         update_normalizer(w.agent, episodes, w.T, w.her_args, w.rng)
-        w.env_steps += cfg.rollouts * w.T * w.world  # per round, so a refill cut short counts its steps
+        w.env_steps += w.flow.rollouts * w.T * w.world  # per round, so a refill cut short counts its steps
     w.say(f"refilled: the buffers hold {w.buffer.n_episodes} episodes (worker {w.rank}) after "
           f"{time.perf_counter() - clock.start:.0f} s")
+
+
+class Flow(typing.NamedTuple):
+    """One worker's share of the run's data flow (data_flow)."""
+
+    rollouts: int  # exploration episodes per cycle
+    batch_size: int  # samples per update (the update averages the workers' gradients)
+    test_rollouts: int  # test episodes per epoch
+    buffer_size: int  # replay capacity (transitions)
+
+
+def data_flow(cfg, world):
+    """This worker's share of the data flow of cfg.agents agents on `world` workers.
+
+    The paper's N agents (section "Train, test, and evaluate") each collect `rollouts` episodes per
+    cycle into their own buffer of `buffer_size` and take `batch_size` samples per update; the
+    authors' update is one Adam step on the gradient of all N x batch_size samples. With --agents N
+    each of the `world` workers does N / world agents' share: rollouts, batch_size, test_rollouts
+    and buffer_size times N / world, and --sync grads averages the workers' gradients, so the Adam
+    step sees the mean over all N x batch_size samples. --agents 0: one agent per worker (as given).
+    """
+    if not cfg.agents:
+        return Flow(cfg.rollouts, cfg.batch_size, cfg.test_rollouts, cfg.buffer_size)
+    if cfg.agents % world:
+        raise UsageError(f"--agents {cfg.agents} must split evenly over the workers, and {world} workers "
+                         f"do not divide it; use a worker count that divides {cfg.agents}.")
+    k = cfg.agents // world
+    return Flow(k * cfg.rollouts, k * cfg.batch_size, k * cfg.test_rollouts, k * cfg.buffer_size)
+
+
+def flow_counts(losses, explore, test, capacity):
+    """This worker's data flow of one epoch as counted (progress.csv, summed over workers)."""
+    return {"episodes_per_cycle": float(np.mean([len(st["is_success"]) for st in explore])),
+            "samples_per_update": float(np.mean([out["samples"] for out in losses])),
+            "test_episodes": float(len(test["is_success"])) if test is not None else 0.0,
+            "buffer_capacity": float(capacity)}
+
+
+FLOW_COUNTS = ("episodes_per_cycle", "samples_per_update", "test_episodes", "buffer_capacity")
+"""progress.csv columns of the data flow, in all workers: exploration episodes stored per cycle,
+samples per update (one Adam step), test episodes per epoch, replay capacity in transitions."""
 
 
 def make_env(cfg):
@@ -764,7 +818,7 @@ PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "crit
             "time_epoch", "time_env", "time_act", "time_learn",
             # test episodes: progress before success_rate moves
             "xy_success", "xy_error", "pos_error", *LIFT_KEYS, "reward_pos",
-            *(f"time_{k}" for k in TIME_PARTS[2:]), "buffer_mb")
+            *(f"time_{k}" for k in TIME_PARTS[2:]), "buffer_mb", *FLOW_COUNTS)
 
 PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error", "reward_ori", "reward_pose")
 
@@ -875,6 +929,10 @@ def parse_config(argv=None):
                 setattr(cfg, k, v)
     for k, v in given.items():
         setattr(cfg, k, v)
+    if cfg.agents > 0 and "resume" not in given:  # the authors' update; workers that split the agents evenly
+        cfg.sync = given.get("sync", "grads")
+        cfg.workers = given.get("workers", max(d for d in range(1, cfg.agents + 1)
+                                               if cfg.agents % d == 0 and d <= (os.cpu_count() or 1)))
     if cfg.kt and cfg.kt != "scratch" and not cfg.teacher and cfg.quick and SHIPPED_TEACHER.is_file():
         cfg.teacher = str(SHIPPED_TEACHER)  # the KT quick presets default to the shipped policy
     check_config(cfg)
@@ -888,6 +946,13 @@ def check_config(cfg):
     for k in ("workers", "epochs", "cycles", "rollouts", "batches", "batch_size", "buffer_size"):
         if getattr(cfg, k) < 1:
             raise UsageError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(cfg, k)}.")
+    if cfg.agents < 0:
+        raise UsageError(f"--agents must be >= 0 (0: one agent per worker), got {cfg.agents}.")
+    if cfg.agents and cfg.sync != "grads":
+        raise UsageError(f"--agents {cfg.agents} takes the authors' update (one Adam step on the workers' "
+                         "averaged gradients), so it needs --sync grads; drop --sync or use --agents 0.")
+    if "RANK" not in os.environ:  # under torchrun the world size is checked when it is known
+        data_flow(cfg, cfg.workers)
     if cfg.test_rollouts < 0:
         raise UsageError(f"--test-rollouts must be >= 0, got {cfg.test_rollouts}.")
     if not 0.0 <= cfg.future_p <= 1.0:
@@ -1106,6 +1171,7 @@ def _free_port():
 def run_torchrun(cfg):
     """Entry under torchrun: the world comes from RANK / WORLD_SIZE / MASTER_ADDR (env://)."""
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    data_flow(cfg, world)  # refuses N agents that the world size does not divide (before any rendezvous)
     dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=cfg.timeout))
     box = [None]
     if rank == 0:
@@ -1125,34 +1191,48 @@ def run_torchrun(cfg):
 
 # -------------------------------------------------------------------- benchmark and entry point
 def benchmark(cfg):
-    """End-to-end env steps/s with 1 and 2 workers, and the learner's share of an epoch.
+    """End-to-end env steps/s of each layout of benchmark_layouts, side by side, and the learner's share.
 
-    Runs one epoch at the given settings (default here: 5 cycles of the paper's 2 rollouts and 40
-    updates, 1 test episode: the paper's 10 % share of test steps) and reads progress.csv:
-    steps/s = env steps / epoch time; learner_share = time_learn / time_epoch;
+    Runs one epoch per layout at the given settings (default here: 5 cycles of the paper's 2 rollouts
+    per agent and 40 updates, 1 test episode per agent: the paper's 10 % share of test steps) and
+    reads progress.csv: steps/s = env steps / epoch time; learner_share = time_learn / time_epoch;
     learner_over_env = (time_epoch - time_env) / time_env
     (everything that is not env stepping: acting, HER sampling, updates, syncs, normalizer, logging).
     """
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for w in (1, 2):
-            c = dataclasses.replace(cfg, workers=w, epochs=1, run_dir=tmp, name=f"bench{w}",
-                                    benchmark=False, tensorboard=False)
+        for label, agents, workers, sync in benchmark_layouts(cfg):
+            c = dataclasses.replace(cfg, agents=agents, workers=workers, sync=sync, epochs=1, run_dir=tmp,
+                                    name=label, benchmark=False, tensorboard=False)
             with open(launch(c) / "progress.csv") as f:
                 row = next(csv.DictReader(f))
             steps = int(row["env_steps"])
             te, tl, tep = (float(row[k]) for k in ("time_env", "time_learn", "time_epoch"))
             updates = c.cycles * c.batches
-            out[f"workers{w}"] = {"env_steps_per_s": round(steps / tep, 1),
-                                  "updates_per_s_incl_sampling": round(updates / tl, 1),
-                                  "env_steps_per_s_per_worker": round(steps / w / tep, 1),
-                                  "learner_share": round(tl / tep, 3),
-                                  "learner_over_env": round((tep - te) / te, 3),
-                                  "time_epoch_s": round(tep, 2)}
-        out["speedup_2_vs_1"] = round(out["workers2"]["env_steps_per_s"]
-                                      / out["workers1"]["env_steps_per_s"], 3)
+            out[label] = {"env_steps_per_s": round(steps / tep, 1),
+                          "updates_per_s_incl_sampling": round(updates / tl, 1),
+                          "samples_per_update": int(float(row["samples_per_update"])),
+                          "env_steps_per_s_per_worker": round(steps / workers / tep, 1),
+                          "learner_share": round(tl / tep, 3),
+                          "learner_over_env": round((tep - te) / te, 3),
+                          "time_epoch_s": round(tep, 2)}
+        first = next(iter(out))
+        for label in list(out)[1:]:
+            out[f"speedup_{label}_vs_{first}"] = round(out[label]["env_steps_per_s"]
+                                                       / out[first]["env_steps_per_s"], 3)
     print(json.dumps(out))
     return out
+
+
+def benchmark_layouts(cfg):
+    """(label, agents, workers, sync) of --benchmark: with --agents N, N agents as cfg.workers and as
+    N worker processes, and one agent per worker on 2 workers (the flow before --agents); without,
+    one agent per worker on 1 and on 2 workers."""
+    if not cfg.agents:
+        return [("workers1", 0, 1, cfg.sync), ("workers2", 0, 2, cfg.sync)]
+    n = cfg.agents
+    layouts = [(f"agents{n}_workers{w}", n, w, "grads") for w in dict.fromkeys((cfg.workers, n))]
+    return layouts + [("agents0_workers2", 0, 2, "params")]
 
 
 def main(argv=None):
