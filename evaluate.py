@@ -172,7 +172,12 @@ def checkpoint_task(path, task=None, goal_only=False):
 
 
 def make_policy(spec, rng):
-    """``policy(obs) -> action`` from a spec: ("zero",), ("random",) or ("checkpoint", path, goal_only)."""
+    """``policy(obs) -> action`` from a spec: ("zero",), ("random",), ("scripted",) (kt.ScriptedTeacher)
+    or ("checkpoint", path, goal_only)."""
+    if spec[0] == "scripted":
+        import kt  # the scripted lift-and-carry controller; it refuses a Pro goal in one sentence
+
+        return kt.ScriptedTeacher()
     if spec[0] == "zero":
         return lambda obs: np.zeros(9, dtype=np.float32)
     if spec[0] == "random":
@@ -604,7 +609,7 @@ def table1(t: Tables):
     for seed in SEEDS:
         cells = [_ms(_scores(t.episodes("position", seed, "position", dr, 10))) for dr in (False, True)]
         lines.append(_row(rel(t.folder("position", seed)), cells, 44, 22))
-    for base in ("zero", "random"):
+    for base in ("zero", "random", "scripted"):
         lines.append(_row(f"{base} baseline", [_ms(_scores(t.run((base,), "position", False, 10)))], 44, 22))
     return t.footer(lines + ["* " + SIM_NOTE[6:]])
 
@@ -832,6 +837,59 @@ def learning_curve(run, out=None):
     return f"wrote {out} ({len(x)} epochs, {x[-1]:,.0f} env steps)"
 
 
+TREND_STEPS = 500_000  # env steps in all: the window of the trend lines of compare_curves
+COMPARE_COLUMNS = ("success_rate", "xy_success", "airborne_last", "test_score")  # compare_curves' rows
+
+
+def run_agents(run):
+    """The agents of a run (config.json: --agents, or one per worker for runs made before it)."""
+    cfg = json.loads((Path(run) / "config.json").read_text())
+    return int(cfg.get("agents") or cfg.get("workers") or 1)
+
+
+def trend(x, y, window=TREND_STEPS):
+    """Trend line as Figure 2 draws one over the raw data: mean of the points within +-window/2."""
+    use = (np.abs(x[:, None] - x[None, :]) <= window / 2) & np.isfinite(y)[None, :]  # [point, neighbour]
+    n = use.sum(1)
+    return np.where(n > 0, (use * np.nan_to_num(y)[None, :]).sum(1) / np.maximum(n, 1), np.nan)
+
+
+def compare_curves(runs, out):
+    """Several runs' Figure 2 measures side by side: per column of COMPARE_COLUMNS a row of two
+    panels, x = env steps in all and x = env steps per agent; raw data faded, trend line solid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = {}
+    for run in runs:
+        path = Path(run) / "progress.csv"
+        if not path.is_file() or not (Path(run) / "config.json").is_file():
+            raise UsageError(f"{run} has no progress.csv and config.json; pass run folders written by "
+                             "train.py (e.g. runs/position-s123).")
+        data[Path(run).name] = (read_progress(path), run_agents(run))
+    columns = [c for c in COMPARE_COLUMNS if all(c in cols for cols, _ in data.values())]
+    fig, axes = plt.subplots(len(columns), 2, figsize=(12, 3.6 * len(columns)), squeeze=False)
+    lines = []
+    for row, column in zip(axes, columns):
+        for name, (cols, agents) in data.items():
+            x, y = cols["env_steps"], cols[column]
+            for ax, scale in zip(row, (1, agents)):
+                line, = ax.plot(x / scale, trend(x, y), label=f"{name} ({agents} agents)")
+                ax.plot(x / scale, y, color=line.get_color(), alpha=0.25, lw=0.8)
+            lines.append(f"{name}: {column} trend {trend(x, y)[-1]:.3f} at {x[-1]:,.0f} env steps "
+                         f"({x[-1] / agents:,.0f} per agent)")
+        for ax, what in zip(row, ("in all", "per agent")):
+            ax.set(title=f"{column} vs env steps {what}", xlabel=f"environment steps {what}", ylabel=column)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return "\n".join(lines + [f"wrote {out}"])
+
+
 # == Command line ============================================================================
 def parse_args(argv=None):
     p = argparse.ArgumentParser(
@@ -839,7 +897,8 @@ def parse_args(argv=None):
         epilog="With no CKPT: evaluates pretrained/position.pt on 1 trajectory and writes a short video.")
     add = p.add_argument
     add("ckpt", nargs="?", help="checkpoint.pt written by train.py")
-    add("--policy", choices=("zero", "random"), help="evaluate a baseline instead of a checkpoint")
+    add("--policy", choices=("zero", "random", "scripted"), help="evaluate a baseline instead of a "
+        "checkpoint (scripted: kt.ScriptedTeacher, the lift-and-carry controller; position task only)")
     for f in fields(EvalSettings):
         kind = {"action": "store_true"} if f.type == "bool" else {"type": int if "int" in f.type else str,
                                                                   "choices": CHOICES.get(f.name)}
@@ -851,7 +910,8 @@ def parse_args(argv=None):
         help="allow a position policy on --task pro, fed the goal's xyz only (Table 4 TEACHER)")
     add("--table", choices=tuple(TABLES), help="print a paper table beside ours")
     add("--figure", choices=tuple(FIGURES), help="draw a paper figure (PNG) from progress.csv")
-    add("--curve", metavar="RUN", help="draw one run's learning curves (PNG) from its progress.csv")
+    add("--curve", metavar="RUN", nargs="+", help="draw one run's learning curves (PNG) from its "
+        "progress.csv; several runs: their Figure 2 measures side by side (OUT_DIR/curve-RUN1-vs-RUN2.png)")
     add("--runs-dir", default="runs", help="where the runs live (default runs)")
     add("--out-dir", default="figures", help="where figures are written (default figures)")
     add("--quick", action="store_true", help="minutes-scale version (numbers not comparable)")
@@ -862,8 +922,11 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     try:
-        if args.curve:
-            print(learning_curve(args.curve))
+        if args.curve and len(args.curve) > 1:
+            names = "-vs-".join(Path(r).name for r in args.curve)
+            print(compare_curves(args.curve, Path(args.out_dir) / f"curve-{names}.png"))
+        elif args.curve:
+            print(learning_curve(args.curve[0]))
         elif args.table or args.figure:
             t = Tables(args.runs_dir, quick=args.quick, train=args.train, workers=args.workers)
             print(TABLES[args.table](t) if args.table else figure(t, args.figure, args.out_dir))

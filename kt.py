@@ -15,6 +15,10 @@ Modes (``MODES``):
   probability p_teacher(epoch) (``teacher_probability``); its episodes are stored like any other.
 - ``scratch``: nothing is transferred (the baseline).
 
+The teacher can also be ``SCRIPTED`` (``--teacher scripted``): ScriptedTeacher, a hand-written
+lift-and-carry controller (section "scripted teacher" below), which drives COLLECT episodes of the
+position task itself (``train.py --preset position --kt collect --teacher scripted``).
+
 Widening. The teacher's first layer computes h = W [o_n; g_n(xyz)] + b (actor) or
 h = W [o_n; g_n(xyz); a / a_max] + b (critic). The student's first layer gets
 W' = [W_o, W_xyz, 0_{256x4}, (W_a)] with the four zero columns at the goal's quaternion inputs, so
@@ -36,13 +40,17 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import sys
 from dataclasses import dataclass, fields
 
 import numpy as np
+import pinocchio
 import torch
+from scipy.spatial.transform import Rotation
 
 import ddpg
+import env
 
 MODES = ("actor-critic", "actor", "collect", "scratch")
 TEACHER_TASK = "position"
@@ -199,7 +207,10 @@ def load_teacher(path_or_ckpt, student_dims: dict | None = None, student_max_act
 
     The teacher must be a checkpoint of the position task (3-D goal) whose observation and action
     sizes (and max_action) equal the student's (41 and 9 for the Pro task); `what` names it in messages.
+    SCRIPTED has no checkpoint to load (build_student makes it a COLLECT teacher) and is refused here.
     """
+    if isinstance(path_or_ckpt, str) and path_or_ckpt == SCRIPTED:
+        raise ddpg.UsageError(SCRIPTED_COLLECT_ONLY)
     sd = student_dims or STUDENT_DIMS
     return ddpg.load_checkpoint(path_or_ckpt, what=what, task=TEACHER_TASK, max_action=student_max_action,
                                 dims={"obs": sd["obs"], "goal": TEACHER_GOAL_DIM, "action": sd["action"]})
@@ -241,9 +252,203 @@ class Teacher:
         return self.deterministic(obs_dict["observation"], obs_dict["desired_goal"])
 
 
+# ----------------------------------------------------------------------------------- scripted teacher
+# A hand-written lift-and-carry controller for the position task (issue 31), with the interface of a
+# trained policy: evaluate.py --policy scripted, and train.py --kt collect --teacher scripted (COLLECT
+# on the position task). Per fingertip i a Cartesian impedance (Jacobian-transpose control)
+#     F_i = K_i clip(x*_i - x_i, MAX_ERROR) + f_i,   tau = clip(sum_i J_i(q)^T F_i + g(q), +-a_max),
+# on the robot model the env loads (pinocchio), x_i from the observation's fresh joint state, the cube
+# from its 10 fps pose. No velocity term: the env's 1 kHz joint damping (SimFinger's safety_kd,
+# env.SAFETY_KD) makes a free fingertip move at about M F (M = J Kd^-1 J^T, its mobility) within a
+# 50 ms action, so a free fingertip gets K_i = APPROACH_RATE / (dt M) (it covers that share of its
+# error per action in every direction; a scalar K above about 1 / (dt max eig M) = 15-20 N/m
+# oscillates at 20 Hz), and a fingertip holding the cube the scalar STIFFNESS. The phase is read from
+# the observation alone (grasp_plan): no memory, no reset between episodes, a dropped cube is grasped
+# again. Deviation from a grasp at cube-centre height: the grip points lie GRASP_HEIGHT above it, so
+# that the cube hangs below the two fingers on opposite faces and the wide lower links clear its top.
+SCRIPTED = "scripted"
+"""--teacher scripted: the COLLECT teacher is ScriptedTeacher instead of a checkpoint (position task)."""
+SCRIPTED_COLLECT_ONLY = ("the scripted teacher (--teacher scripted) has no networks to transfer and drives "
+                         "COLLECT episodes of the position task only; use --kt collect --task position.")
+POSITION_ONLY = ("the scripted controller controls the cube position only, so it cannot act on a Pro-task "
+                 "goal (7-D); use it on the position task (--task position).")
+OBS_Q, OBS_CUBE_POS, OBS_CUBE_QUAT = slice(0, 9), slice(27, 30), slice(30, 34)
+"""Parts of the 41-D observation (env.CubeTrajectoryEnv._observation): q, cube position, quaternion."""
+TIP_FRAMES = ("finger_tip_link_0", "finger_tip_link_120", "finger_tip_link_240")
+ELBOW_JOINTS = ("finger_middle_to_lower_joint_0", "finger_middle_to_lower_joint_120",
+                "finger_middle_to_lower_joint_240")  # their xy at env.Q_INIT: each finger's base direction
+APPROACH_RATE = 0.5  # a free fingertip's impedance moves it about this share of its error per action
+STIFFNESS = 25.0  # N/m: K of a fingertip that holds the cube
+MAX_ERROR = 0.05  # m: the impedance sees at most this position error
+CLEARANCE = 0.02  # m: gap between a fingertip at its pre-grasp point and its face
+GRASP_HEIGHT = 0.014  # m: the grip points lie this high above the cube centre (the cube hangs below them)
+HOVER = 0.02  # m: the fingertips travel over to the pre-grasp points this high above the cube's top
+FUNNEL = 0.02  # m: a fingertip descends from the hover height as it comes this close over its point
+REACHED = 0.01  # m: a fingertip this close (horizontally) to its pre-grasp point is over it
+ALIGNED = 0.004  # m: a fingertip this close to its grip point's line along the face normal is aligned
+TOUCH = 0.01  # m: a fingertip on its face whose surface is this close to the face touches it
+SQUEEZE_FORCE = 1.5  # N: the two fingers on opposite faces press them this hard
+STEADY_FORCE = 0.2  # N: the third finger presses its face this hard (more tips the cube over its far edge)
+CARRY_FORCE = 0.25  # N: per finger of the pair, the most force that pulls the held cube toward the goal
+CARRY_RANGE = 0.01  # m: the pull grows linearly up to CARRY_FORCE over this distance from the goal
+CAMERA_WEIGHT = 0.01  # the camera's cube xy, weighted this little, fills in what the fingertips leave open
+FACE_CHOICES = np.array(list(itertools.permutations(range(4), 3)))  # 3 fingers -> 3 distinct side faces
+
+
+def side_normals(quat) -> np.ndarray:
+    """The outward normals (4, 3) of the cube's four side faces: +- its two local axes (rotation of the
+    quaternion xyzw) that are closest to horizontal."""
+    axes = Rotation.from_quat(quat).as_matrix().T  # rows: the cube's local x, y, z axes in the world
+    two = axes[np.argsort(np.abs(axes[:, 2]))[:2]]
+    return np.concatenate([two, -two])
+
+
+def assign_faces(normals, directions) -> np.ndarray:
+    """Outward normals (3, 3) of the faces of three fingers pointing along `directions` (3, 3): of the
+    24 one-to-one choices among the four `normals`, the one that maximises sum_i directions_i . n_i."""
+    scores = np.asarray(directions) @ np.asarray(normals).T  # [finger, face]
+    best = FACE_CHOICES[np.argmax(scores[[0, 1, 2], FACE_CHOICES].sum(axis=1))]
+    return normals[best]
+
+
+def finger_faces(tips, cube_pos, cube_quat, bases, reach):
+    """Outward normals (3, 3) of the side faces the three fingers hold: a fingertip beside the cube
+    (within `reach` horizontally, below its top) points at its own face, the others point from the
+    cube toward their fingers' bases (assign_faces)."""
+    flat = (tips - cube_pos) * [1.0, 1.0, 0.0]
+    beside = (np.linalg.norm(flat, axis=1) < reach) & (tips[:, 2] < cube_pos[2] + env.CUBE_WIDTH / 2)
+    dirs = np.where(beside[:, None], flat, (bases - cube_pos) * [1.0, 1.0, 0.0])
+    dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-9)
+    return assign_faces(side_normals(cube_quat), dirs)
+
+
+def approach_targets(tips, pre, hover):
+    """Waypoints (3, 3) toward the pre-grasp points `pre`: up to the `hover` height and over, descending
+    as a fingertip comes within REACHED + FUNNEL over its point (continuous, so no phase chatter)."""
+    far = np.clip((np.linalg.norm((tips - pre)[:, :2], axis=1) - REACHED) / FUNNEL, 0.0, 1.0)
+    low = np.clip((hover - tips[:, 2]) / (hover - pre[:, 2]), 0.0, 1.0)  # 1 at the pre-grasp height
+    over = np.maximum(1.0 - low, 1.0 - far)  # sideways only once high enough, or when close
+    targets = tips + over[:, None] * (pre - tips)
+    targets[:, 2] = pre[:, 2] + far * (hover - pre[:, 2])
+    return targets
+
+
+def grasp_plan(tips, cube_pos, cube_quat, goal, bases, tip_radius):
+    """The scripted controller's fingertip targets x*_i (3, 3), feed-forward forces f_i (3, 3), phase and
+    which fingertips hold the cube (stiffness STIFFNESS; the others move freely).
+
+    Grip points: GRASP_HEIGHT above the cube centre on the faces of finger_faces, a touching fingertip's
+    centre h = width / 2 + tip radius out. Two fingers hold opposite faces (the pair), the third a face
+    between them. A fingertip is aligned within ALIGNED of the line through its grip point along the
+    face normal at most CLEARANCE + REACHED out, and touches when it is on its face within TOUCH.
+    Phases: approach (approach_targets to the pre-grasp points CLEARANCE out; aligned fingertips wait),
+    squeeze (the pair aligned or touching: targets the grip points, plus the pair pressing
+    SQUEEZE_FORCE and the third finger STEADY_FORCE, the pair balancing the third finger's push), carry
+    (the pair touching: the same grasp around the grip centre estimated from the touching fingertips,
+    plus m_cube g / 2 upward per pair finger and a pull toward the goal of at most CARRY_FORCE; at the
+    goal it holds). The third finger joins when it is aligned or touching, else keeps approaching.
+    """
+    h = env.CUBE_WIDTH / 2 + tip_radius
+    grip = cube_pos + [0.0, 0.0, GRASP_HEIGHT]
+    normals = finger_faces(tips, grip, cube_quat, bases, h + CLEARANCE + REACHED)
+    n = normals * [1.0, 1.0, 0.0]  # the horizontal directions out of the faces, for their positions
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rel = tips - grip
+    out = np.sum(rel * n, axis=1)  # fingertip centre's distance out from the grip point along n_i
+    side = rel - out[:, None] * n  # offset from the line through the grip point along n_i
+    aligned = (np.linalg.norm(side, axis=1) < ALIGNED) & (out < h + CLEARANCE + REACHED)
+    on_face = np.all(np.abs(np.c_[np.linalg.norm(side[:, :2], axis=1), side[:, 2] + GRASP_HEIGHT])
+                     < env.CUBE_WIDTH / 2, axis=1)
+    touching = on_face & (out < h + TOUCH)
+    pair = np.any(n @ n.T < -0.5, axis=1)
+    ready = aligned | touching
+    hover = cube_pos[2] + env.CUBE_WIDTH / 2 + tip_radius + HOVER
+    targets = approach_targets(tips, grip + (h + CLEARANCE) * n, hover)
+    if not np.all(ready[pair]):
+        return targets, np.zeros((3, 3)), "approach", np.zeros(3, dtype=bool)
+    press = -(touching * np.where(pair, SQUEEZE_FORCE, STEADY_FORCE))[:, None] * normals
+    forces = press - pair[:, None] * press.sum(axis=0) / 2  # the pair balances the third finger
+    if not np.all(touching[pair]):
+        return np.where(ready[:, None], grip + h * n, targets), forces, "squeeze", np.zeros(3, dtype=bool)
+    rows = np.r_[n[touching, :2], CAMERA_WEIGHT * np.eye(2)]
+    rhs = np.r_[np.sum(tips * n, axis=1)[touching] - h, CAMERA_WEIGHT * grip[:2]]
+    centre = np.r_[np.linalg.lstsq(rows, rhs, rcond=None)[0], tips[touching, 2].mean()]
+    pull = (np.asarray(goal, dtype=np.float64) - cube_pos) / CARRY_RANGE  # the camera: no tilt bias
+    pull *= CARRY_FORCE / max(np.linalg.norm(pull), 1.0)
+    forces += pair[:, None] * (pull + [0.0, 0.0, -env.CUBE_MASS * env.GRAVITY[2] / 2])
+    return np.where(touching[:, None], centre + h * n, targets), forces, "carry", touching
+
+
+class ScriptedTeacher(Teacher):
+    """The scripted lift-and-carry controller (grasp_plan) as a position-task policy: `act` and
+    `__call__` as Teacher's (the same exploration rule as ddpg.DDPG.act), 9 torques in +-env.ACTION_MAX.
+
+    Kinematics and gravity come from the finger URDF the env loads (env.robot_urdf(physics, robot)):
+    pinocchio's framesForwardKinematics, computeFrameJacobian (LOCAL_WORLD_ALIGNED) of the tip frames
+    TIP_FRAMES and computeGeneralizedGravity; its 9 joints are the env's, in the env's order.
+    """
+
+    def __init__(self, physics: str = "official", robot: str = "current"):
+        self.model = pinocchio.buildModelFromUrdf(env.robot_urdf(physics, robot))
+        self.data = self.model.createData()
+        self.tips = [self.model.getFrameId(name) for name in TIP_FRAMES]
+        pinocchio.framesForwardKinematics(self.model, self.data, env.Q_INIT.astype(np.float64))
+        self.bases = np.array([self.data.oMi[self.model.getJointId(j)].translation for j in ELBOW_JOINTS])
+        self.tip_radius = float(np.abs(env.official_link_hulls()["tip"][:, :2]).max())  # its half-width
+        self.max_action = env.ACTION_MAX
+        self.goal_dim = TEACHER_GOAL_DIM
+
+    def kinematics(self, q):
+        """Fingertip positions (3, 3) and linear Jacobians (3, 3, 9) at joint positions q (9,)."""
+        m, d = self.model, self.data
+        q = np.asarray(q, dtype=np.float64)
+        pinocchio.framesForwardKinematics(m, d, q)
+        tips = np.array([d.oMf[f].translation for f in self.tips])
+        frame = pinocchio.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        jacs = np.array([pinocchio.computeFrameJacobian(m, d, q, f, frame)[:3] for f in self.tips])
+        return tips, jacs
+
+    def gravity(self, q) -> np.ndarray:
+        """g(q) (9,): the joint torques that hold the fingers still against gravity."""
+        return pinocchio.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=np.float64))
+
+    def plan(self, obs, g):
+        """grasp_plan of one observation (41,) and 3-D goal: tips, Jacobians, then what grasp_plan returns."""
+        obs = np.asarray(obs, dtype=np.float64)
+        tips, jacs = self.kinematics(obs[OBS_Q])
+        plan = grasp_plan(tips, obs[OBS_CUBE_POS], obs[OBS_CUBE_QUAT], g, self.bases, self.tip_radius)
+        return (tips, jacs, *plan)
+
+    def torques(self, obs, g) -> np.ndarray:
+        """tau = clip(sum_i J_i^T (K clip(x*_i - x_i, MAX_ERROR) + f_i) + g(q), +-a_max) for one state."""
+        tips, jacs, targets, forces, _, held = self.plan(obs, g)
+        tau = self.gravity(np.asarray(obs, dtype=np.float64)[OBS_Q])
+        for jac, tip, target, force, holds in zip(jacs, tips, targets, forces, held):
+            error = target - tip
+            error *= min(1.0, MAX_ERROR / max(np.linalg.norm(error), 1e-9))
+            stiffness = STIFFNESS * np.eye(3)
+            if not holds:  # a free fingertip: K = rate / (dt * its mobility J Kd^-1 J^T)
+                mobility = jac @ np.diag(1.0 / env.SAFETY_KD) @ jac.T
+                stiffness = APPROACH_RATE / (env.STEP_SIZE * env.SIM_DT) * np.linalg.inv(mobility)
+            tau = tau + jac.T @ (stiffness @ error + force)
+        return np.clip(tau, -self.max_action, self.max_action).astype(np.float32)
+
+    def deterministic(self, obs, g) -> np.ndarray:
+        """Torques for one state (41,), (3,) or a batch [B, 41], [B, 3]; a 7-D goal is refused."""
+        obs, g = np.asarray(obs, dtype=np.float64), np.asarray(g, dtype=np.float64)
+        if g.shape[-1] != TEACHER_GOAL_DIM:
+            raise ddpg.UsageError(POSITION_ONLY)
+        if obs.ndim == 1:
+            return self.torques(obs, g)
+        return np.stack([self.torques(o, gi) for o, gi in zip(obs, g)])
+
+
 # ----------------------------------------------------------------------------------- students
-def build_student(mode: str, teacher_ckpt, agent, s: KTSettings | None = None):
+def build_student(mode: str, teacher_ckpt, agent, s: KTSettings | None = None, robot: str = "current"):
     """Prepare a fresh Pro-task `ddpg.DDPG` student in place for KT `mode`; return the teacher or None.
+
+    teacher_ckpt = SCRIPTED (COLLECT on the position task only): the student (3-D goal) stays fresh and
+    the teacher is ScriptedTeacher on the finger model of `robot` (env.ROBOT_CHOICES).
 
     actor-critic: actor, critic <- widened teacher nets; targets <- copies; normalizers carried.
     actor:        actor <- widened teacher actor; actor target <- copy; critic fresh; normalizers
@@ -258,6 +463,10 @@ def build_student(mode: str, teacher_ckpt, agent, s: KTSettings | None = None):
         raise ddpg.UsageError(f"unknown KT mode {mode!r}; choose one of {', '.join(MODES)}.")
     if mode == "scratch":
         return None
+    if isinstance(teacher_ckpt, str) and teacher_ckpt == SCRIPTED:
+        if mode != "collect" or agent.dims["goal"] != TEACHER_GOAL_DIM:
+            raise ddpg.UsageError(SCRIPTED_COLLECT_ONLY)
+        return ScriptedTeacher(robot=robot)
     if teacher_ckpt is None:
         raise ddpg.UsageError(f"KT mode {mode!r} needs a teacher; pass --teacher CKPT (a position-task "
                               "checkpoint).")

@@ -128,6 +128,13 @@ kt.py
        test_train_real_envs_position_then_pro_collect
   a teacher of the wrong task or shape is refused in one sentence
     -> test_kt_refuses_mismatched_or_wrong_task_teacher
+  the scripted lift-and-carry teacher (--teacher scripted): pinocchio FK and gravity of the env's
+  robot; lifts and holds from seeded starts on both physics; reaches a 3-D goal; a policy's interface,
+  a Pro goal refused; COLLECT on the position task stores its episodes, and resumes
+    -> test_kt_scripted_fk_equals_env_tip_positions, test_kt_scripted_lifts_and_holds_on_both_physics,
+       test_kt_scripted_reaches_a_3d_goal_within_2_cm,
+       test_kt_scripted_acts_like_a_policy_and_refuses_a_pro_goal,
+       test_kt_scripted_collect_on_position_task_stores_teacher_episodes_and_resumes
 
 train.py
   N workers (seed + rank); progress.csv, config.json, checkpoint.pt, best.pt; both tasks
@@ -169,7 +176,8 @@ evaluate.py
     -> test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails
   tables and figures beside the paper's; commands for missing runs; --curve
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
-       test_evaluate_learning_curve_panels_from_progress
+       test_evaluate_learning_curve_panels_from_progress,
+       test_evaluate_compare_curves_two_runs_per_agent_and_trend
   the KT teacher: the one the KT runs used, else the shipped policy, else runs/position-s123
   the KT figure: reward panels; the paper's four claims judged holds / does not / within noise
     -> test_evaluate_kt_figure_reward_panels_and_claim_verdicts
@@ -1953,6 +1961,155 @@ def test_kt_cli_reports_zero_difference_for_transfer_modes(tmp_path):
     assert "actor=fresh" in lines["collect"] and "driver=teacher" in lines["collect"]
 
 
+# kt.py: the scripted lift-and-carry teacher (issue 31)
+_KT_LIFT_STEPS = 60  # actions (3 s): reach, grasp and lift by about 2.5 s, then hold
+_KT_HOLD_STEPS = 10  # the last actions over which the cube must stay off the floor
+
+
+def _kt_scripted_run(teacher, e, seed, goal_of_start, steps):
+    """One episode of the scripted teacher from the env's seeded training start, the goal a function
+    of the start position; returns (goal, the exact cube poses after each action, the last info)."""
+    e.reset(seed=seed)
+    pose = e.unwrapped.initial_cube_pose
+    goal = goal_of_start(np.asarray(pose[0]))
+    o, _ = e.reset(seed=seed, options={"trajectory": [(0, goal)], "cube_pose": pose})
+    poses = []
+    for _ in range(steps):
+        o, _, _, _, info = e.step(teacher(o))
+        poses.append(e.unwrapped.cube_state())
+    return goal, poses, info
+
+
+def test_kt_scripted_fk_equals_env_tip_positions():
+    """pinocchio on the env's URDF, fed q in the env's joint order (env.JOINTS), puts the three tip
+    frames where pybullet puts the env's tip links (env.TIP_LINKS), to < 1 mm at random joint positions;
+    and its gravity torques g(q) hold the fingers still where zero torque lets them fall."""
+    teacher = kt.ScriptedTeacher()
+    e = env.make("position")
+    e.reset(seed=0)
+    cid, fid = e.unwrapped._cid, e.unwrapped._fid
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.uniform(env.Q_LOW, env.Q_HIGH)
+        for j, qj in zip(env.JOINTS, q):
+            pybullet.resetJointState(fid, j, qj, 0.0, physicsClientId=cid)
+        want = [pybullet.getLinkState(fid, link, computeForwardKinematics=True, physicsClientId=cid)[4]
+                for link in env.TIP_LINKS]
+        tips, jacs = teacher.kinematics(q)
+        assert np.max(np.abs(tips - np.array(want))) < 1e-3
+        assert jacs.shape == (3, 3, 9) and np.all(jacs[0][:, 3:] == 0)  # finger 0 moves its tip only
+    drift = {}
+    for name, torques in (("gravity", teacher.gravity), ("zero", lambda q: np.zeros(9))):
+        o, _ = e.reset(seed=0)
+        for _ in range(20):
+            o, *_ = e.step(np.clip(torques(o["observation"][:9]), -env.ACTION_MAX, env.ACTION_MAX))
+        drift[name] = np.max(np.abs(o["observation"][:9] - env.Q_INIT))
+    assert drift["gravity"] < 0.01 < 0.2 < drift["zero"], drift
+    e.close()
+
+
+def test_kt_scripted_reaches_a_3d_goal_within_2_cm():
+    """From the RRC start (centre, yaw 0) to a goal 6 cm up and 3 cm aside: after 60 actions the cube
+    is within 2 cm of it (the exact simulator pose and info['pos_error']), off the floor, on both
+    physics."""
+    teacher = kt.ScriptedTeacher()
+    for physics in env.PHYSICS_CHOICES:
+        e = env.make("position", physics=physics, noisy_reset=False, episode_steps=60, steps_per_goal=60)
+        start = np.array(env.RRC_INITIAL_CUBE_POSITION)
+        goal = start + [0.03, 0.0, 0.06]
+        o, _ = e.reset(seed=0, options={"trajectory": [(0, goal)]})
+        for _ in range(60):
+            o, _, _, _, info = e.step(teacher(o))
+        pos, quat = e.unwrapped.cube_state()
+        assert np.linalg.norm(pos - goal) < 0.02 and info["pos_error"] < 0.02 and info["is_success"] == 1.0
+        assert env.lowest_corner_height(pos, quat) > env.AIRBORNE_CLEARANCE
+        e.close()
+
+
+def test_kt_scripted_acts_like_a_policy_and_refuses_a_pro_goal(capsys):
+    """act / __call__ as a trained policy (9 torques in the action space, ddpg.DDPG.act's exploration
+    rule); a Pro-task goal (7-D) is refused in one sentence, by the policy and by the CLIs."""
+    teacher = kt.ScriptedTeacher()
+    e = env.make("pro")
+    o, _ = e.reset(seed=0)
+    obs, g = o["observation"], o["desired_goal"][:3]
+    a = teacher.act(obs, g)
+    assert a.shape == (9,) and a.dtype == np.float32 and np.all(np.abs(a) <= env.ACTION_MAX) and np.any(a)
+    assert np.array_equal(teacher({"observation": obs, "desired_goal": g}), a)
+    assert np.array_equal(teacher.act(np.stack([obs, obs]), np.stack([g, g])), np.stack([a, a]))
+    rng = np.random.default_rng(0)
+    assert np.array_equal(teacher.act(obs, g, explore=True, noise_eps=0.0, random_eps=0.0, rng=rng), a)
+    rand = np.stack([teacher.act(obs, g, explore=True, noise_eps=0.0, random_eps=1.0, rng=rng)
+                     for _ in range(300)])
+    assert np.all(np.abs(rand) <= env.ACTION_MAX) and abs(rand.var() - env.ACTION_MAX ** 2 / 3) < 0.005
+    for refuse in (lambda: teacher(o), lambda: teacher.act(obs, o["desired_goal"], explore=True, rng=rng)):
+        with pytest.raises(ddpg.UsageError) as err:
+            refuse()
+        msg = str(err.value)
+        assert "position only" in msg and msg.endswith(".") and msg.count(". ") == 0 and "\n" not in msg
+    e.close()
+    assert evaluate.main(["--policy", "scripted", "--task", "pro", "--episodes", "1", "--agent-steps", "1",
+                          "--workers", "1"]) == 2
+    assert "position only" in capsys.readouterr().err
+    with pytest.raises(train.UsageError, match="position task only"):
+        train.parse_config(["--preset", "pro-collect", "--teacher", "scripted"])
+    with pytest.raises(train.UsageError, match="transfers to the Pro task"):  # other modes stay Pro-only
+        train.parse_config(["--preset", "position", "--kt", "actor", "--teacher", "scripted"])
+    with pytest.raises(ddpg.UsageError, match="position task only"):
+        kt.build_student("collect", kt.SCRIPTED, _kt_student())
+    cfg = train.parse_config(["--preset", "position", "--kt", "collect", "--teacher", "scripted"])
+    assert (cfg.task, cfg.kt, cfg.teacher) == ("position", "collect", kt.SCRIPTED)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("physics", env.PHYSICS_CHOICES)
+def test_kt_scripted_lifts_and_holds_on_both_physics(physics):
+    """From the env's first 10 seeded training starts, the goal 8 cm up above the start: the cube's
+    lowest corner (env.lowest_corner_height of the exact simulator pose) is above 1 cm at each of the
+    last 10 of 60 actions (lift, then hold) in at least 9, and info['airborne'] agrees at the end."""
+    teacher = kt.ScriptedTeacher(physics)
+    e = env.make("position", physics=physics, episode_steps=_KT_LIFT_STEPS, steps_per_goal=_KT_LIFT_STEPS)
+    held = []
+    for seed in range(10):
+        _, poses, info = _kt_scripted_run(teacher, e, seed, lambda p: np.r_[p[:2], 0.08], _KT_LIFT_STEPS)
+        low = [env.lowest_corner_height(pos, quat) for pos, quat in poses[-_KT_HOLD_STEPS:]]
+        held.append(min(low) > env.AIRBORNE_CLEARANCE)
+        assert info["airborne"] == float(low[-1] > env.AIRBORNE_CLEARANCE)
+    e.close()
+    assert sum(held) >= 9, held
+
+
+@pytest.mark.slow
+def test_kt_scripted_collect_on_position_task_stores_teacher_episodes_and_resumes(tmp_path):
+    """train.py --preset position --kt collect --teacher scripted: p_teacher at epoch 0 is the reference
+    0.9 (a 2-episode epoch has no teacher episode with probability 0.01), so --kt-teacher-p-high 1 makes
+    both exploration episodes the teacher's, with the exploration noise off: progress.csv teacher_share
+    is 1, the buffer holds 2 + 1 episodes per epoch, and each stored exploration episode's actions are
+    the scripted teacher's on its stored observations and goals (the student's test episode's are not).
+    A --resume (the teacher rebuilt from config.json) adds an epoch of the same kind."""
+    assert kt.teacher_probability(0) == 0.9
+    args = ["--preset", "position", "--kt", "collect", "--teacher", "scripted", "--agents", "0",
+            "--workers", "1", "--epochs", "1", "--cycles", "1", "--rollouts", "2", "--batches", "1",
+            "--test-rollouts", "1", "--batch-size", "32", "--buffer-size", "10000", "--physics", "fast",
+            "--kt-teacher-p-high", "1", "--no-kt-early-noise", "--noise-eps", "0", "--random-eps", "0",
+            "--name", "sc"]
+    r = _train_run(tmp_path, *args, timeout=300)
+    assert r.returncode == 0, r.stderr
+    r = _train_run(tmp_path, "--resume", str(tmp_path / "sc"), "--epochs", "2", timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "sc" / "config.json").read_text())["teacher"] == kt.SCRIPTED
+    rows = _train_progress(tmp_path / "sc")
+    assert [(int(row["epoch"]), float(row["teacher_share"])) for row in rows] == [(0, 1.0), (1, 1.0)]
+    teacher = kt.ScriptedTeacher(physics="fast")
+    for epoch, chunk in enumerate(sorted((tmp_path / "sc" / "buffers" / "worker0").glob("*.npz"))):
+        z = np.load(chunk)
+        assert list(z["slots"]) == [3 * epoch, 3 * epoch + 1, 3 * epoch + 2]  # 2 exploration + 1 test
+        for i, teacher_drove in ((0, True), (1, True), (2, False)):
+            again = teacher.act(z["obs"][i, :-1], z["g"][i])  # the stored (float32) observations
+            close = np.mean(np.max(np.abs(again - z["actions"][i]), axis=1) < 1e-3)
+            assert close > 0.9 if teacher_drove else close < 0.1, (epoch, i, close)
+
+
 # ================================================================================================
 # train.py: workers, runs, failures (issue 3)
 # ================================================================================================
@@ -2990,6 +3147,34 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
     assert "3 epochs" in msg and "3,000 env steps" in msg
     with pytest.raises(ddpg.UsageError):
         evaluate.learning_curve(tmp_path / "missing")
+
+
+def test_evaluate_compare_curves_two_runs_per_agent_and_trend(tmp_path):
+    """--curve RUN1 RUN2: both runs' Figure 2 measures, x in all and per agent (--agents, or the
+    workers of a run made before it); the trend line is the mean of the raw points within
+    +-TREND_STEPS / 2 env steps (hand-computed), blank cells skipped."""
+    w = evaluate.TREND_STEPS
+    header = "epoch,env_steps,success_rate,xy_success,airborne_last,test_score\n"
+    runs = {"old": ({"workers": 2}, [(0, 0.0, ""), (w / 4, 0.2, ""), (w, 0.4, 0.1), (2 * w, 1.0, 0.0)]),
+            "new": ({"workers": 2, "agents": 8}, [(0, 0.1, 0.0), (w, 0.3, 0.5)])}
+    for name, (cfg, rows) in runs.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(cfg))
+        (tmp_path / name / "progress.csv").write_text(header + "".join(
+            f"{i},{x:.0f},{y},{y},{a},-1\n" for i, (x, y, a) in enumerate(rows)))
+    assert evaluate.run_agents(tmp_path / "old") == 2 and evaluate.run_agents(tmp_path / "new") == 8
+    cols = evaluate.read_progress(tmp_path / "old" / "progress.csv")
+    np.testing.assert_allclose(evaluate.trend(cols["env_steps"], cols["success_rate"]),
+                               [0.1, 0.1, 0.4, 1.0])  # x=0 and w/4 average each other; w, 2w alone
+    air = evaluate.trend(cols["env_steps"], cols["airborne_last"])
+    assert np.isnan(air[:2]).all() and list(air[2:]) == [0.1, 0.0]
+    out = tmp_path / "fig" / "cmp.png"
+    msg = evaluate.compare_curves([tmp_path / "old", tmp_path / "new"], out)
+    assert out.stat().st_size > 1000
+    assert f"new: success_rate trend 0.300 at {w:,} env steps ({w // 8:,} per agent)" in msg, msg
+    assert f"old: success_rate trend 1.000 at {2 * w:,} env steps ({w:,} per agent)" in msg, msg
+    assert evaluate.main(["--curve", str(tmp_path / "old"), str(tmp_path / "missing"),
+                          "--out-dir", str(tmp_path)]) == 2
 
 
 # ================================================================================================

@@ -169,13 +169,15 @@ class Config:
                                   "(stored and normalized, no updates), e.g. on a machine without the "
                                   "stored buffers; 0: off")
     kt: str | None = arg(None, "knowledge transfer mode for --task pro: actor-critic, actor, collect or "
-                               "scratch (kt.py)")
+                               "scratch (kt.py); --kt collect --teacher scripted also on --task position")
     teacher: str | None = arg(None, "position-task teacher checkpoint for --kt actor-critic / actor / collect"
-                                    " (--quick: pretrained/position.pt)")
+                                    " (--quick: pretrained/position.pt), or 'scripted' (kt.ScriptedTeacher)")
     kt_carry_normalizer: bool = arg(True, "KT: carry the teacher's full normalizer state (False = reference: "
                                           "its mean/std for one cycle)")
     kt_early_noise: bool = arg(True, "KT: \"increase action noise early\": noise 0.3 / random 0.4 decaying to"
                                      " the base over 50 epochs")
+    kt_teacher_p_high: float = arg(0.9, "KT COLLECT: probability that the teacher drives an exploration "
+                                        "episode before epoch 50 (reference 0.9; 1: every one)")
     hours: float | None = arg(None, "stop cleanly (after an epoch, checkpoint and buffers saved) before H "
                                     "hours have passed")
     deadline: str | None = arg(None, "stop cleanly before this local time HH:MM (the next one to come)")
@@ -242,7 +244,8 @@ def worker(rank, world, cfg, run_path, stop_event=None, stop_at=None):
         for cycle in range(cfg.cycles):
             if w.stop.requested():
                 return w.finish(stopped_at=(epoch, cycle))
-            tmask, dmask = w.kt.teacher_episodes(epoch, flow.rollouts, rng) if w.teacher else (None, None)
+            tmask, dmask = (w.kt.teacher_episodes(epoch, flow.rollouts, rng, w.kt.settings_from(cfg))
+                            if w.teacher else (None, None))
             episodes, st = rollout(env, agent, flow.rollouts, T, True, noise, rng, clock, w.teacher,
                                    tmask, dmask)
             explore.append(st)
@@ -438,7 +441,7 @@ def setup_worker(rank, world, cfg, run_path, stop):
 
         w.kt = kt
         if not cfg.resume or cfg.kt == "collect":  # a resumed student's weights come from its checkpoint
-            w.teacher = kt.build_student(cfg.kt, cfg.teacher, w.agent, kt.settings_from(cfg))
+            w.teacher = kt.build_student(cfg.kt, cfg.teacher, w.agent, kt.settings_from(cfg), robot=cfg.robot)
     if cfg.resume:
         ckpt = ddpg.load_checkpoint(str(w.ckpt_path))
         w.agent.load_state_dict(ckpt)
@@ -977,16 +980,21 @@ def check_config(cfg):
         except Exception as e:  # noqa: BLE001 - any import/registry failure is a user error here
             raise UsageError(f"cannot find env {cfg.env_id!r} ({type(e).__name__}: {e}); register it "
                              "or pass --env-module with the package that does.") from None
+    if not 0.0 <= cfg.kt_teacher_p_high <= 1.0:
+        raise UsageError(f"--kt-teacher-p-high is a probability in [0, 1], got {cfg.kt_teacher_p_high}.")
     if cfg.kt:
-        if cfg.task != "pro":
+        import kt  # refuses a teacher of the wrong task or observation / action layout
+
+        scripted = cfg.teacher == kt.SCRIPTED  # kt.ScriptedTeacher: COLLECT on the position task
+        if cfg.task != "pro" and not (scripted and cfg.kt == "collect"):
             raise UsageError(f"--kt {cfg.kt} transfers to the Pro task; add --task pro.")
+        if scripted and (cfg.kt != "collect" or cfg.task != "position"):
+            raise UsageError(kt.SCRIPTED_COLLECT_ONLY)
         if cfg.kt != "scratch" and not cfg.teacher and not cfg.resume:
             raise UsageError(f"--kt {cfg.kt} needs --teacher CKPT (a position-task checkpoint).")
         if cfg.init_from:
             raise UsageError("--init-from and --kt both set the starting weights; use only one.")
-        if cfg.teacher:
-            import kt  # refuses a teacher of the wrong task or observation / action layout
-
+        if cfg.teacher and not scripted:
             kt.load_teacher(cfg.teacher, what="--teacher")
     if cfg.preset == "dr-tune" and not cfg.init_from and not cfg.resume:
         raise UsageError("preset dr-tune tunes a trained agent; add --init-from CKPT (a non-DR run's "
