@@ -69,6 +69,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     rng = np.random.default_rng([seed, 7])
     heuristic = StuckHeuristic() if stuck else None
     obs, _ = e.reset(seed=seed, options={"trajectory": trajectory})
+    segments = GoalSegments(e.unwrapped.settings.success_threshold)
     totals = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
     frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
@@ -79,8 +80,10 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
             random_steps += 1
         else:
             action = np.asarray(policy(obs), dtype=np.float32)
+        goal = obs["desired_goal"]
         obs, _, terminated, truncated, info = e.step(action)
         steps += 1
+        segments.step(goal, obs, info, last=k == agent_steps - 1 or terminated or truncated)
         for key in totals:
             totals[key] += float(info.get(key, 0.0))
         if heuristic is not None:
@@ -91,13 +94,38 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
             break
     n = e.unwrapped.settings.step_size * steps  # simulator steps
     e.close()
-    out = {"score": totals["rrc_score"], "steps": steps, "random_steps": random_steps}
+    out = {"score": totals["rrc_score"], "steps": steps, "random_steps": random_steps, **segments.counts}
     if task == "pro":
         out.update(rrc2020_score=totals["rrc2020_score"], pos_dev_m=totals["pos_dev"] / n,
                    ori_dev_rad=totals["ori_dev"] / n, ori_dev_deg=math.degrees(totals["ori_dev"] / n))
     if render_steps:
         out["frames"] = frames
     return out
+
+
+DROP_GOAL_Z = env.CUBE_WIDTH / 2 + 0.02  # m: above this goal height a cube coming down is a drop
+
+
+class GoalSegments:
+    """One RRC episode's goal segments (a goal held from its start time to the next one's) and drops.
+
+    counts: segments, segments_reached (the cube position, as observed, within the success radius of
+    the segment's goal at its last step) and drops (the cube stops being airborne, info['airborne'],
+    while the active goal is above DROP_GOAL_Z, so the cube was meant to stay up)."""
+
+    def __init__(self, radius):
+        self.radius, self.airborne = radius, False
+        self.counts = {"segments": 0, "segments_reached": 0, "drops": 0}
+
+    def step(self, goal, obs, info, last):
+        """After one env step: `goal` is the one the action was chosen for, `obs` / `info` the step's."""
+        if last or not np.array_equal(obs["desired_goal"], goal):  # the segment of `goal` ends here
+            self.counts["segments"] += 1
+            error = np.linalg.norm(obs["achieved_goal"][:3] - goal[:3])
+            self.counts["segments_reached"] += int(error <= self.radius)
+        airborne = bool(info.get("airborne", 0.0))
+        self.counts["drops"] += int(self.airborne and not airborne and goal[2] > DROP_GOAL_Z)
+        self.airborne = airborne
 
 
 TRAIN_KEYS = ("success", "xy_success", "xy_error", "pos_error", "lifted_any", "lifted_last", "airborne_any",
@@ -312,6 +340,11 @@ def print_evaluation(results, task, spec, s, quick=False):
         print(f"mean position deviation dev_dis: {pm:.4f} m +- {ps:.4f}\n"
               f"mean orientation deviation dev_angle: {om:.1f} deg +- {osd:.1f}\n"
               f"RRC 2020 level-4 score: {rm:,.0f} +- {rs:,.0f}")
+    if all("segments" in r for r in results):
+        reached, total = sum(r["segments_reached"] for r in results), sum(r["segments"] for r in results)
+        print(f"goal segments ending within {env.EnvSettings().success_threshold * 100:.0f} cm: {reached} of "
+              f"{total}; drops (airborne cube down while its goal is up): "
+              + ", ".join(str(r["drops"]) for r in results))
     if s.stuck:
         random_steps = ", ".join(str(r["random_steps"]) for r in results)
         print(f"random steps taken by the stuck heuristic: {random_steps}")

@@ -174,6 +174,8 @@ evaluate.py
     -> test_evaluate_train_protocol_errors_and_standard_errors_by_hand
   --stuck: 7 random actions after 50 steps more than 4 cm off in xy
     -> test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails
+  RRC episodes count goal segments that end within 2 cm and drops of a lifted cube
+    -> test_evaluate_goal_segments_reached_and_drops_hand_counted
   tables and figures beside the paper's; commands for missing runs; --curve
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
        test_evaluate_learning_curve_panels_from_progress,
@@ -2891,6 +2893,23 @@ def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, st
         assert doc[k]["mean"] == pytest.approx(x.mean())
         assert doc[k]["se"] == pytest.approx(x.std(ddof=1) / 3**0.5)
     assert evaluate.main(args[:-2] + ["--stuck"]) == 2  # RRC-only options are refused
+
+
+def test_evaluate_goal_segments_reached_and_drops_hand_counted():
+    """GoalSegments on a hand-made 6-step episode: goal A (high) for 3 steps, then goal B (on the
+    floor) for 3. A ends 1 cm off (reached, radius 2 cm), B ends 3 cm off (not reached). The cube is
+    airborne at steps 1-2 and comes down at step 3 while A (high) is active: one drop; it is airborne
+    again at step 4 and comes down at step 5 under B (a set-down on a floor goal): no drop."""
+    a, b = np.array([0.0, 0.0, 0.08]), np.array([0.05, 0.0, 0.0325])
+    goals = [a, a, a, b, b, b]  # the goal each action was chosen for
+    nxt = goals[1:] + [b]  # the goal the observation after the step shows
+    achieved = [a, a, a + [0.01, 0, 0], b, b, b + [0.03, 0, 0]]
+    airborne = [1, 1, 0, 1, 0, 0]
+    seg = evaluate.GoalSegments(0.02)
+    for t in range(6):
+        seg.step(goals[t], {"desired_goal": nxt[t], "achieved_goal": achieved[t]},
+                 {"airborne": float(airborne[t])}, last=t == 5)
+    assert seg.counts == {"segments": 2, "segments_reached": 1, "drops": 1}
 
 
 def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():

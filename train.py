@@ -386,9 +386,9 @@ class Worker:
             raise RuntimeError("the launching train.py process is gone; stopping this worker.")
         if self.log:
             done = (cycle + 1) * self.flow.rollouts * self.T * self.world
-            self.log.pbar.update(1)
             self.log.pbar.set_postfix_str(f"epoch {epoch} env steps {self.env_steps + done:,} "
                                           f"({done / (time.perf_counter() - clock.start):.0f}/s)")
+            self.log.pbar.update(1)  # after the text: a log line shows this cycle's, not the last one's
 
     def end_epoch(self, epoch, clock, losses, explore, test, noise):
         """Average the epoch's metrics over workers, save buffer and checkpoint, write progress."""
