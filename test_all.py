@@ -2063,6 +2063,25 @@ def test_kt_scripted_acts_like_a_policy_and_refuses_a_pro_goal(capsys):
     assert (cfg.task, cfg.kt, cfg.teacher) == ("position", "collect", kt.SCRIPTED)
 
 
+def test_kt_collect_teacher_deterministic_p_reaches_the_teacher_draws():
+    """--kt-teacher-deterministic-p sets the share of teacher episodes acted without noise (reference
+    0.05): with 1 every teacher episode of kt.teacher_episodes is deterministic, with 0 none is; the
+    default draws equal KTSettings()'s; outside [0, 1] it is a one-sentence usage error."""
+    base = ["--preset", "position", "--kt", "collect", "--teacher", "scripted"]
+    draws = {}
+    for p in (None, "0", "1"):
+        cfg = train.parse_config(base + ([] if p is None else ["--kt-teacher-deterministic-p", p]))
+        draws[p] = kt.teacher_episodes(0, 2000, np.random.default_rng(5), kt.settings_from(cfg))
+    ref = kt.teacher_episodes(0, 2000, np.random.default_rng(5), kt.KTSettings())
+    assert all(np.array_equal(a, b) for a, b in zip(draws[None], ref))
+    teacher, det = draws["1"]
+    assert 1600 < teacher.sum() < 2000 and np.array_equal(det, teacher)  # p_teacher 0.9 at epoch 0
+    assert draws["0"][0].sum() == teacher.sum() and not draws["0"][1].any()
+    assert 40 < draws[None][1].sum() < 140  # about 0.05 x 0.9 x 2000 = 90
+    with pytest.raises(train.UsageError, match=r"--kt-teacher-deterministic-p is a probability in \[0, 1\]"):
+        train.parse_config(base + ["--kt-teacher-deterministic-p", "1.5"])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("physics", env.PHYSICS_CHOICES)
 def test_kt_scripted_lifts_and_holds_on_both_physics(physics):

@@ -178,6 +178,8 @@ class Config:
                                      " the base over 50 epochs")
     kt_teacher_p_high: float = arg(0.9, "KT COLLECT: probability that the teacher drives an exploration "
                                         "episode before epoch 50 (reference 0.9; 1: every one)")
+    kt_teacher_deterministic_p: float = arg(0.05, "KT COLLECT: probability that a teacher episode is acted "
+                                                  "without exploration noise (reference 0.05; 1: every one)")
     hours: float | None = arg(None, "stop cleanly (after an epoch, checkpoint and buffers saved) before H "
                                     "hours have passed")
     deadline: str | None = arg(None, "stop cleanly before this local time HH:MM (the next one to come)")
@@ -980,8 +982,10 @@ def check_config(cfg):
         except Exception as e:  # noqa: BLE001 - any import/registry failure is a user error here
             raise UsageError(f"cannot find env {cfg.env_id!r} ({type(e).__name__}: {e}); register it "
                              "or pass --env-module with the package that does.") from None
-    if not 0.0 <= cfg.kt_teacher_p_high <= 1.0:
-        raise UsageError(f"--kt-teacher-p-high is a probability in [0, 1], got {cfg.kt_teacher_p_high}.")
+    for flag in ("kt_teacher_p_high", "kt_teacher_deterministic_p"):
+        if not 0.0 <= getattr(cfg, flag) <= 1.0:
+            name = "--" + flag.replace("_", "-")
+            raise UsageError(f"{name} is a probability in [0, 1], got {getattr(cfg, flag)}.")
     if cfg.kt:
         import kt  # refuses a teacher of the wrong task or observation / action layout
 
