@@ -923,6 +923,51 @@ def compare_curves(runs, out):
     return "\n".join(lines + [f"wrote {out}"])
 
 
+PAIRED_KEYS = ("success", "xy_success", "airborne_last", "lifted_last", "xy_error", "score")
+"""--paired: what two evaluations of the same episodes are compared on (where both files hold it)."""
+PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "simulator_steps_per_episode")
+"""--paired: what must agree for two --json files to hold the same episodes."""
+
+
+def paired(a_path, b_path):
+    """B minus A over the same episodes: for each PAIRED_KEYS measure the mean +- SE of the
+    per-episode differences d_i = b_i - a_i (SE = sd(d) / sqrt(n)), the gap in SE, and on how many
+    episodes B is better (lower is better for xy_error). Both files are `--json` output of one
+    protocol, task, seed and physics (RRC files: the same goal trajectories too)."""
+    docs = []
+    for path in (a_path, b_path):
+        try:
+            doc = json.loads(Path(path).read_text())
+            docs.append(doc if doc["episodes"] else {}["episodes"])
+        except (OSError, ValueError, TypeError, KeyError):
+            raise UsageError(f"{path} is not a readable evaluation; pass two files written by "
+                             "`evaluate.py ... --json FILE`.") from None
+    a, b = docs
+    differ = [k for k in PAIRED_SAME if a.get(k) != b.get(k)]
+    if len(a["episodes"]) != len(b["episodes"]):
+        differ.append("number of episodes")
+    if any(x.get("trajectory") != y.get("trajectory") for x, y in zip(a["episodes"], b["episodes"])):
+        differ.append("goal trajectories")
+    if differ:
+        raise UsageError(f"{a_path} and {b_path} differ in {', '.join(differ)}, so their episodes are not "
+                         "the same; evaluate both with the same --protocol, --task, --seed, --physics and "
+                         "--episodes.")
+    n = len(a["episodes"])
+    how = f"{a.get('protocol', 'rrc')} protocol, {a['physics']} physics, seed {a['seed']}"
+    lines = [f"B {b_path} ({b.get('policy')}) minus A {a_path} ({a.get('policy')}), paired over the same "
+             f"{n} episodes ({how}): mean +- SE"]
+    for k in PAIRED_KEYS:
+        if k not in a["episodes"][0] or k not in b["episodes"][0]:
+            continue
+        d = np.array([y[k] - x[k] for x, y in zip(a["episodes"], b["episodes"])], dtype=float)
+        se = float(d.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        better = int(np.sum(-d > 0 if k == "xy_error" else d > 0))
+        gap = f"{d.mean() / se:+.1f} SE" if se > 0 else "no spread"
+        lines.append(f"  {k:14s} {d.mean():+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
+                     f"worse on {int(np.sum(d != 0)) - better})")
+    return "\n".join(lines)
+
+
 # == Command line ============================================================================
 def parse_args(argv=None):
     p = argparse.ArgumentParser(
@@ -945,6 +990,8 @@ def parse_args(argv=None):
     add("--figure", choices=tuple(FIGURES), help="draw a paper figure (PNG) from progress.csv")
     add("--curve", metavar="RUN", nargs="+", help="draw one run's learning curves (PNG) from its "
         "progress.csv; several runs: their Figure 2 measures side by side (OUT_DIR/curve-RUN1-vs-RUN2.png)")
+    add("--paired", metavar=("A.json", "B.json"), nargs=2, help="B minus A over the same episodes "
+        "(two --json files of one protocol, seed and physics): mean +- SE per measure")
     add("--runs-dir", default="runs", help="where the runs live (default runs)")
     add("--out-dir", default="figures", help="where figures are written (default figures)")
     add("--quick", action="store_true", help="minutes-scale version (numbers not comparable)")
@@ -955,7 +1002,9 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     try:
-        if args.curve and len(args.curve) > 1:
+        if args.paired:
+            print(paired(*args.paired))
+        elif args.curve and len(args.curve) > 1:
             names = "-vs-".join(Path(r).name for r in args.curve)
             print(compare_curves(args.curve, Path(args.out_dir) / f"curve-{names}.png"))
         elif args.curve:

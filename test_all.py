@@ -2409,10 +2409,14 @@ def test_train_resume_continues(tmp_path):
     assert train.main(cfg) == 0
     run = tmp_path / "res"
     first = _train_load(run / "checkpoint.pt")
-    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "3")
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", "3", "--keep-epochs", "1, 2,9")
     assert r.returncode == 0, r.stderr
     ck = _train_load(run / "checkpoint.pt")
     assert ck["epoch"] == 2
+    # --keep-epochs: copies at epochs 1 and 2 (9 never came; epoch 0 ran without the flag)
+    assert sorted(p.name for p in run.glob("checkpoint-e*.pt")) == ["checkpoint-e1.pt", "checkpoint-e2.pt"]
+    assert _train_load(run / "checkpoint-e1.pt")["epoch"] == 1
+    _train_assert_same_agent(_train_load(run / "checkpoint-e2.pt"), ck)
     rows = _train_progress(run)
     assert [int(x["epoch"]) for x in rows] == [0, 1, 2]
     assert [int(x["env_steps"]) for x in rows] == [70, 140, 210]
@@ -2420,7 +2424,8 @@ def test_train_resume_continues(tmp_path):
     assert all(int(s["step"]) == 3 * 3 * 4 for s in ck["actor_optim"]["state"].values())
     assert float(np.asarray(ck["o_norm"]["count"])[0]) == 1 + 3 * 4 * _TRAIN_T
     assert not torch.equal(ck["actor"]["net.0.weight"], first["actor"]["net.0.weight"])
-    assert json.loads((run / "config.json").read_text())["epochs"] == 3
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["epochs"] == 3 and saved["keep_epochs"] == "1, 2,9"  # kept for the next resume
 
 
 _TRAIN_SLOW = [a if a != "TrainPoint-v0" else "TrainPointSlow-v0" for a in _TRAIN_TINY]
@@ -2658,7 +2663,7 @@ def test_train_bad_flag_exits_2_without_traceback(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("train.py: error:") and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune"])
+@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune", "keep"])
 def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint at all")
@@ -2669,7 +2674,7 @@ def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
     args = {"flag": ["--no-such-flag"], "init_from": ["--init-from", str(bad)],
             "resume": ["--resume", str(folder)], "resume_dir": ["--resume", str(tmp_path / "none")],
             "teacher": ["--task", "pro", "--kt", "actor", "--teacher", str(bad)],
-            "dr_tune": ["--preset", "dr-tune"]}[kind]
+            "dr_tune": ["--preset", "dr-tune"], "keep": ["--keep-epochs", "61,7b"]}[kind]
     try:
         code = train.main(["--run-dir", str(tmp_path), *args])
     except SystemExit as e:  # argparse's own errors exit from inside parse_args
@@ -2929,6 +2934,34 @@ def test_evaluate_goal_segments_reached_and_drops_hand_counted():
         seg.step(goals[t], {"desired_goal": nxt[t], "achieved_goal": achieved[t]},
                  {"airborne": float(airborne[t])}, last=t == 5)
     assert seg.counts == {"segments": 2, "segments_reached": 1, "drops": 1}
+
+
+def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
+    """--paired on two hand-made 4-episode train-protocol files: success A 1,0,0,1 / B 1,1,0,0 gives
+    d = 0,+1,0,-1 (mean 0, sd sqrt(2/3), SE sqrt(2/3)/2 = 0.4082; better on 1, worse on 1); score
+    A -10,-20,-30,-40 / B -8,-20,-26,-46 gives d = +2,0,+4,-6 (mean 0, sd sqrt(56/3), SE 2.1602);
+    xy_error A 0.05 each / B 0.04,0.05,0.06,0.03 gives d = -0.01,0,+0.01,-0.02 (lower is better:
+    better on 2, worse on 1). A file of another seed, a missing file and a file with no episodes
+    are refused in one sentence, exit 2."""
+    def doc(success, score, xy_error, seed=0):
+        eps = [{"success": a, "score": b, "xy_error": c} for a, b, c in zip(success, score, xy_error)]
+        return {"policy": "p", "task": "position", "protocol": "train", "start": "train", "seed": seed,
+                "physics": "official", "episodes": eps}
+    a = doc([1, 0, 0, 1], [-10, -20, -30, -40], [0.05] * 4)
+    b = doc([1, 1, 0, 0], [-8, -20, -26, -46], [0.04, 0.05, 0.06, 0.03])
+    for name, d in (("a.json", a), ("b.json", b), ("other.json", {**b, "seed": 1}), ("empty.json", {})):
+        (tmp_path / name).write_text(json.dumps(d))
+    assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
+    rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines()[1:]}
+    assert set(rows) == {"success", "score", "xy_error"}  # only the measures both files hold
+    assert rows["success"][1:4] == ["+0.0000", "+-", f"{math.sqrt(2 / 3) / 2:.4f}"]
+    assert rows["score"][1:4] == ["+0.0000", "+-", f"{math.sqrt(56 / 3) / 2:.4f}"]
+    assert rows["xy_error"][1] == "-0.0050" and "better on 2 of 4, worse on 1)" in " ".join(rows["xy_error"])
+    assert "better on 1 of 4, worse on 1)" in " ".join(rows["success"])
+    for bad, word in (("other.json", "seed"), ("missing.json", "missing.json"), ("empty.json", "empty.json")):
+        assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / bad)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0] and err[0].endswith(".")
 
 
 def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():

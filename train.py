@@ -180,6 +180,8 @@ class Config:
                                         "episode before epoch 50 (reference 0.9; 1: every one)")
     kt_teacher_deterministic_p: float = arg(0.05, "KT COLLECT: probability that a teacher episode is acted "
                                                   "without exploration noise (reference 0.05; 1: every one)")
+    keep_epochs: str = arg("", "also keep checkpoint.pt as checkpoint-e<EPOCH>.pt at these epochs (comma-"
+                               "separated, e.g. 61,76,99,120), for screens later; '': none")
     hours: float | None = arg(None, "stop cleanly (after an epoch, checkpoint and buffers saved) before H "
                                     "hours have passed")
     deadline: str | None = arg(None, "stop cleanly before this local time HH:MM (the next one to come)")
@@ -735,7 +737,12 @@ class RunLog:
                "wall_time": round(self.wall_before + time.time() - self.t_start, 2),
                **progress_fields(metrics, self.cfg)}
         ckpt = make_checkpoint(w.agent, self.cfg, epoch, w.env_steps, states, {**row, "best": w.best})
-        for path in (w.ckpt_path, self.run_path / "best.pt") if improved else (w.ckpt_path,):
+        paths = [w.ckpt_path]
+        if improved:
+            paths.append(self.run_path / "best.pt")
+        if epoch in kept_epochs(self.cfg):  # a copy for a later screen (--keep-epochs)
+            paths.append(self.run_path / f"checkpoint-e{epoch}.pt")
+        for path in paths:
             try:
                 ddpg.save_checkpoint(str(path), ckpt)
             except OSError as e:
@@ -944,8 +951,19 @@ def parse_config(argv=None):
     return cfg
 
 
+def kept_epochs(cfg):
+    """The epochs of --keep-epochs as a set of ints (UsageError if it is not a comma-separated list)."""
+    try:
+        epochs = {int(e) for e in cfg.keep_epochs.split(",") if e.strip()}
+    except ValueError:
+        raise UsageError(f"--keep-epochs takes comma-separated epoch numbers (e.g. 61,76,99,120), got "
+                         f"{cfg.keep_epochs!r}.") from None
+    return epochs
+
+
 def check_config(cfg):
     """Refuse settings that cannot work, with one sentence naming the fix (UsageError)."""
+    kept_epochs(cfg)
     if cfg.refill_episodes < 0:
         raise UsageError(f"--refill-episodes must be >= 0, got {cfg.refill_episodes}.")
     for k in ("workers", "epochs", "cycles", "rollouts", "batches", "batch_size", "buffer_size"):
