@@ -25,7 +25,8 @@ on the official physics; ``--physics fast`` (the training geometry) is labelled 
 
 Usage (``--help``): ``python evaluate.py [CKPT | --policy zero|random] [--episodes 15 --seed 0 ...]``,
 ``--table 1|2|3|4|raw`` / ``--figure 2|dr|kt`` [--quick] [--train] (from train.py's runs
-``runs/<preset>[-quick]-s<seed>``, evaluations cached beside each checkpoint), ``--curve RUN``.
+``runs/<preset>[-quick]-s<seed>``, evaluations cached beside each checkpoint), ``--curve RUN``,
+``--paired A.json B.json`` (two evaluations of the same episodes, paired).
 """
 
 from __future__ import annotations
@@ -938,10 +939,12 @@ def paired(a_path, b_path):
     for path in (a_path, b_path):
         try:
             doc = json.loads(Path(path).read_text())
-            docs.append(doc if doc["episodes"] else {}["episodes"])
-        except (OSError, ValueError, TypeError, KeyError):
+        except (OSError, ValueError):
+            doc = None
+        if not isinstance(doc, dict) or not doc.get("episodes"):
             raise UsageError(f"{path} is not a readable evaluation; pass two files written by "
-                             "`evaluate.py ... --json FILE`.") from None
+                             "`evaluate.py ... --json FILE`.")
+        docs.append(doc)
     a, b = docs
     differ = [k for k in PAIRED_SAME if a.get(k) != b.get(k)]
     if len(a["episodes"]) != len(b["episodes"]):
