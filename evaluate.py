@@ -793,9 +793,9 @@ KT_SE = 2.0  # a claim "A above B" holds when the gap of the window means exceed
 
 
 def _gap(a, b):
-    """Mean and standard error of a - b, paired by epoch over the same window: runs of one seed draw
-    the same test goals at an epoch (their curves rise and fall together), so the pairing removes
-    the goals' share of the spread."""
+    """Mean and standard error of a - b, paired element by element: by epoch over the same window
+    (runs of one seed draw the same test goals at an epoch, so their curves rise and fall together)
+    or by episode (--paired); the pairing removes the goals' share of the spread."""
     d = np.asarray(a, float) - np.asarray(b, float)
     return float(np.nanmean(d)), float(np.nanstd(d, ddof=1) / np.sqrt(np.sum(np.isfinite(d))))
 
@@ -932,7 +932,7 @@ PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "si
 
 def paired(a_path, b_path):
     """B minus A over the same episodes: for each PAIRED_KEYS measure the mean +- SE of the
-    per-episode differences d_i = b_i - a_i (SE = sd(d) / sqrt(n)), the gap in SE, and on how many
+    per-episode differences d_i = b_i - a_i (_gap: SE = sd(d) / sqrt(n)), the gap in SE, and on how many
     episodes B is better (lower is better for xy_error). Both files are `--json` output of one
     protocol, task, seed and physics (RRC files: the same goal trajectories too)."""
     docs = []
@@ -962,11 +962,12 @@ def paired(a_path, b_path):
     for k in PAIRED_KEYS:
         if k not in a["episodes"][0] or k not in b["episodes"][0]:
             continue
-        d = np.array([y[k] - x[k] for x, y in zip(a["episodes"], b["episodes"])], dtype=float)
-        se = float(d.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        xa, xb = ([e[k] for e in doc["episodes"]] for doc in (a, b))
+        mean, se = _gap(xb, xa)
+        d = np.asarray(xb, float) - np.asarray(xa, float)
         better = int(np.sum(-d > 0 if k == "xy_error" else d > 0))
-        gap = f"{d.mean() / se:+.1f} SE" if se > 0 else "no spread"
-        lines.append(f"  {k:14s} {d.mean():+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
+        gap = f"{mean / se:+.1f} SE" if se > 0 else "no spread"
+        lines.append(f"  {k:14s} {mean:+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
                      f"worse on {int(np.sum(d != 0)) - better})")
     return "\n".join(lines)
 
