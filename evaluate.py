@@ -956,15 +956,17 @@ def paired(a_path, b_path):
                          "the same; evaluate both with the same --protocol, --task, --seed, --physics and "
                          "--episodes.")
     n = len(a["episodes"])
+    if n < 2:
+        raise UsageError(f"{a_path} and {b_path} hold {n} episode each, and a paired SE needs at least 2; "
+                         "evaluate both with --episodes 2 or more.")
     how = f"{a.get('protocol', 'rrc')} protocol, {a['physics']} physics, seed {a['seed']}"
     lines = [f"B {b_path} ({b.get('policy')}) minus A {a_path} ({a.get('policy')}), paired over the same "
              f"{n} episodes ({how}): mean +- SE"]
     for k in PAIRED_KEYS:
         if k not in a["episodes"][0] or k not in b["episodes"][0]:
             continue
-        xa, xb = ([e[k] for e in doc["episodes"]] for doc in (a, b))
-        mean, se = _gap(xb, xa)
-        d = np.asarray(xb, float) - np.asarray(xa, float)
+        d = np.array([y[k] - x[k] for x, y in zip(a["episodes"], b["episodes"])], dtype=float)
+        mean, se = _gap(d, 0.0)
         better = int(np.sum(-d > 0 if k == "xy_error" else d > 0))
         gap = f"{mean / se:+.1f} SE" if se > 0 else "no spread"
         lines.append(f"  {k:14s} {mean:+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "

@@ -2941,15 +2941,17 @@ def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
     d = 0,+1,0,-1 (mean 0, sd sqrt(2/3), SE sqrt(2/3)/2 = 0.4082; better on 1, worse on 1); score
     A -10,-20,-30,-40 / B -8,-20,-26,-46 gives d = +2,0,+4,-6 (mean 0, sd sqrt(56/3), SE 2.1602);
     xy_error A 0.05 each / B 0.04,0.05,0.06,0.03 gives d = -0.01,0,+0.01,-0.02 (lower is better:
-    better on 2, worse on 1). A file of another seed, a missing file and a file with no episodes
-    are refused in one sentence, exit 2."""
+    better on 2, worse on 1). A file of another seed, a missing file, a file with no episodes and
+    two 1-episode files (no SE) are refused in one sentence, exit 2."""
     def doc(success, score, xy_error, seed=0):
         eps = [{"success": a, "score": b, "xy_error": c} for a, b, c in zip(success, score, xy_error)]
         return {"policy": "p", "task": "position", "protocol": "train", "start": "train", "seed": seed,
                 "physics": "official", "episodes": eps}
     a = doc([1, 0, 0, 1], [-10, -20, -30, -40], [0.05] * 4)
     b = doc([1, 1, 0, 0], [-8, -20, -26, -46], [0.04, 0.05, 0.06, 0.03])
-    for name, d in (("a.json", a), ("b.json", b), ("other.json", {**b, "seed": 1}), ("empty.json", {})):
+    one = {**a, "episodes": a["episodes"][:1]}
+    for name, d in (("a.json", a), ("b.json", b), ("other.json", {**b, "seed": 1}), ("empty.json", {}),
+                    ("one.json", one), ("one-b.json", {**b, "episodes": b["episodes"][:1]})):
         (tmp_path / name).write_text(json.dumps(d))
     assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
     rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines()[1:]}
@@ -2962,6 +2964,9 @@ def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
         assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / bad)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and word in err[0] and err[0].endswith(".")
+    assert evaluate.main(["--paired", str(tmp_path / "one.json"), str(tmp_path / "one-b.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "at least 2" in err[0] and err[0].endswith(".")
 
 
 def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():
