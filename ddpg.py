@@ -40,6 +40,8 @@ Run `python ddpg.py --benchmark` to print update speed at batch 256 with the pap
 import argparse
 import copy
 import dataclasses
+import hashlib
+import io
 import json
 import os
 import sys
@@ -516,6 +518,7 @@ def save_checkpoint(path, ckpt):
 
 
 _DIM_NAMES = {"obs": "observation", "goal": "goal", "action": "action"}
+CHECKPOINT_FIX = "pass a checkpoint.pt written by train.py"  # the fix every checkpoint refusal names
 
 
 def load_checkpoint(path, *, what="checkpoint", task=None, env_id=None, dims=None, max_action=None):
@@ -529,8 +532,8 @@ def load_checkpoint(path, *, what="checkpoint", task=None, env_id=None, dims=Non
     Raises UsageError (one sentence: the problem and the fix) when anything does not fit.
     """
     name = what if isinstance(path, dict) else f"{what} {os.fspath(path)}"
-    fix = "pass a checkpoint.pt written by train.py"
-    ckpt = path if isinstance(path, dict) else _read_checkpoint(os.fspath(path), name, fix)
+    fix = CHECKPOINT_FIX
+    ckpt = path if isinstance(path, dict) else _read_checkpoint(os.fspath(path), name)[0]
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise UsageError(f"{name} is not a {FORMAT} checkpoint (found {found!r}); {fix}.")
@@ -563,17 +566,30 @@ def load_checkpoint(path, *, what="checkpoint", task=None, env_id=None, dims=Non
     return ckpt
 
 
-def _read_checkpoint(path, name, fix):
-    """torch.load(weights_only=True) of an untrusted file; every failure becomes a UsageError."""
-    if not os.path.isfile(path):
-        raise UsageError(f"{name} does not exist; {fix}.")
+def load_checkpoint_sha256(path, *, what="checkpoint", **checks):
+    """load_checkpoint of a file read once, and the sha256 of the very bytes it was loaded from:
+    (ckpt, sha256 hex). The weights and the hash cannot disagree, whatever happens to the file later."""
+    name = f"{what} {os.fspath(path)}"
+    ckpt, sha256 = _read_checkpoint(os.fspath(path), name)
+    return load_checkpoint(ckpt, what=name, **checks), sha256
+
+
+def _read_checkpoint(path, name, fix=CHECKPOINT_FIX):
+    """torch.load(weights_only=True) of an untrusted file read once into memory: (checkpoint, sha256
+    of its bytes); every failure becomes a UsageError."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        raise UsageError(f"{name} does not exist or cannot be read; {fix}.") from None
     try:
         with warnings.catch_warnings():  # e.g. "pickle protocol 4" notes about foreign files
             warnings.simplefilter("ignore")
-            return torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - foreign pickles, truncated or corrupted files fail in many ways
         raise UsageError(f"{name} is unreadable ({type(e).__name__}: truncated, corrupted or not a "
                          f"weights-only torch file); {fix}.") from None
+    return ckpt, hashlib.sha256(data).hexdigest()
 
 
 def slim_checkpoint(ckpt):

@@ -4,7 +4,8 @@ Read top to bottom: the task (this docstring, the constants, EnvSettings), the g
 math, the gymnasium env (its API first, world building and stepping after), the geometry of the
 "fast" training physics, and the benchmark / physics-comparison command line at the bottom.
 
-Tasks (paper, Methods "Environment"); ``env.make(task, **settings)`` builds one:
+Tasks (paper, Methods "Environment"); ``env.make(task, **settings)`` builds one, and so does
+``gymnasium.make(env.GYM_IDS[task], **settings)`` (ids registered on import):
 
 * ``position``: "Move Cube on Trajectory" (RRC 2021). Goal g = cube position (x, y, z); G = 3.
 * ``pro``: "Move Cube on Trajectory Pro". Goal g = (x, y, z, qx, qy, qz, qw); G = 7.
@@ -169,6 +170,19 @@ GOAL_XY_RADIUS = ARENA_RADIUS - CUBE_3D_RADIUS  # 0.138708 m
 MIN_HEIGHT = CUBE_WIDTH / 2  # 0.0325
 MAX_HEIGHT = 0.1  # d_h of Eq. 1
 RRC_EPISODE_LENGTH = 120_000  # move_cube_on_trajectory.EPISODE_LENGTH
+
+# render(): two views side by side above a caption; save_video writes them
+VIEW_SIZE = (320, 240)  # px per view
+RENDER_VIEWS = {  # camera target (m), distance (m), yaw, pitch, vertical field of view (deg)
+    "above": ((0.0, 0.0, 0.03), 0.42, 0.0, -62.0, 50.0),  # over the wall, between the finger links
+    "side": ((0.0, 0.0, 0.06), 0.45, 30.0, -8.0, 40.0),  # at table height: how high the cube is
+}
+CAPTION_HEIGHT = 22  # px
+MARKER_EDGE = 0.002  # m: thickness of the goal's wire cube (a solid marker would hide the cube)
+VIDEO_EVERY = 2  # agent steps per video frame
+VIDEO_FPS = 1000 // STEP_SIZE // VIDEO_EVERY  # 10 frames per second of episode time (20 Hz control)
+VIDEO_SUFFIXES = (".gif", ".mp4", ".png")  # save_video: an animation, or a still of STILL_FRAMES frames
+STILL_FRAMES, STILL_COLUMNS = 4, 2
 RRC_FIRST_GOAL_DURATION = 30_000
 RRC_GOAL_DURATION = 10_000
 # The official RRC 2021 start: move_cube_on_trajectory.INITIAL_CUBE_POSITION = (0, 0, 0.0325), a python
@@ -254,6 +268,26 @@ def make(task="position", **settings):
     if bad:
         raise ValueError(f"unknown env setting(s) {', '.join(bad)}; valid ones: {', '.join(sorted(names))}.")
     return CubeTrajectoryEnv(EnvSettings(task=task, **settings))
+
+
+GYM_IDS = {"position": "TriFingerMoveCubeOnTrajectory-v0", "pro": "TriFingerMoveCubeOnTrajectoryPro-v0"}
+
+
+def gym_make(task, render_mode="rgb_array", **settings):
+    """Entry point of ``gymnasium.make(env.GYM_IDS[task], **settings)``: ``make(task, **settings)``,
+    plus gymnasium's render_mode argument (None or 'rgb_array', the only frames this env renders)."""
+    _check_choice("render_mode", render_mode, (None, *CubeTrajectoryEnv.metadata["render_modes"]))
+    e = make(task, **settings)
+    e.render_mode = render_mode
+    return e
+
+
+for _task, _gym_id in GYM_IDS.items():
+    if _gym_id not in gym.registry:  # a second import (importlib.reload) keeps the first registration
+        # max_episode_steps=None: no TimeLimit wrapper. The env truncates itself after episode_steps
+        # (2,400 steps in mode 'rrc'); a registered limit would cut RRC episodes and ignore episode_steps.
+        gym.register(_gym_id, entry_point=f"{__name__}:gym_make", max_episode_steps=None,
+                     kwargs={"task": _task})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -404,6 +438,13 @@ def sample_rrc_trajectory(task, rng, goal_duration=None):
     return [(t, sample_goal(task, rng)) for t in times]
 
 
+def rrc_trajectories(task, n, seed, goal_duration=None):
+    """The first n RRC goal trajectories of seed ``seed`` (sample_rrc_trajectory, one numpy Generator
+    in sequence): the same seed gives the same list, and a longer list extends it."""
+    rng = np.random.default_rng(seed)
+    return [sample_rrc_trajectory(task, rng, goal_duration) for _ in range(n)]
+
+
 # --------------------------------------------------------------------------------------------------
 # The environment
 # --------------------------------------------------------------------------------------------------
@@ -493,6 +534,7 @@ class CubeTrajectoryEnv(gym.Env):
         self._obs_pose = self._noisy_pose(self._held) if s.domain_randomization else self._held
         self._prev_obs_pose = self._obs_pose
         self._vel = np.zeros(7)
+        self._score = 0.0  # sum of info["rrc_score"] over the episode's steps (render's caption)
         return self._observation(), {"time_index": self._t}
 
     def step(self, action):
@@ -518,6 +560,7 @@ class CubeTrajectoryEnv(gym.Env):
         self._advance(np.clip(a, -MAX_MOTOR_TORQUE, MAX_MOTOR_TORQUE), s.step_size)
         self._step_count += 1
         info = self._substep_scores(t0)
+        self._score += info["rrc_score"]
         self._update_held_pose(new_frame=self._cam_t[-1] > t0)
         obs = self._observation()
         ag = obs["achieved_goal"]
@@ -536,26 +579,36 @@ class CubeTrajectoryEnv(gym.Env):
         r = goal_reward(achieved_goal, desired_goal, self.settings)
         return float(r) if np.ndim(r) == 0 else r
 
-    def render(self, width=320, height=240):
-        """RGB frame (height, width, 3) uint8 from pybullet's CPU renderer, goal shown as a green
-        translucent cube (a visual-only body: it has no collision shape, so physics is unchanged)."""
+    def render(self, width=VIEW_SIZE[0], height=VIEW_SIZE[1]):
+        """RGB frame (height + CAPTION_HEIGHT, 2 width, 3) uint8: the arena from above and low from
+        the side (RENDER_VIEWS; the side view leaves the containment wall out, which would hide the
+        cube) from pybullet's CPU renderer, the active goal as a green wire cube, and a caption: time,
+        cube-to-goal distance, the episode's score so far (sum of info['rrc_score']). The marker is a
+        visual-only body and the wall's colour is visual only, so the physics is unchanged."""
         if not self._built:
             raise RuntimeError("Call reset() before render().")
-        cid = self._cid
-        goal = self._active_goal(max(self._t, 0))
-        orn = goal[3:7] if self.goal_dim == 7 else (0, 0, 0, 1)
+        cid, t = self._cid, max(self._t, 0)
+        goal = self._active_goal(t)
         if self._marker is None:
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[CUBE_WIDTH / 2] * 3,
-                                      rgbaColor=(0.1, 0.9, 0.1, 0.45), physicsClientId=cid)
-            self._marker = p.createMultiBody(baseVisualShapeIndex=vis, basePosition=goal[:3],
-                                             baseOrientation=orn, physicsClientId=cid)
-        p.resetBasePositionAndOrientation(self._marker, goal[:3], orn, physicsClientId=cid)
-        view = p.computeViewMatrixFromYawPitchRoll((0, 0, 0.05), 0.65, 45.0, -45.0, 0.0, 2,
-                                                   physicsClientId=cid)
-        proj = p.computeProjectionMatrixFOV(50.0, width / height, 0.01, 2.0, physicsClientId=cid)
-        img = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER,
-                               physicsClientId=cid)[2]
-        return np.asarray(img, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+            self._marker = _goal_marker(cid)
+        p.resetBasePositionAndOrientation(self._marker, goal[:3], goal[3:7] if self.goal_dim == 7 else
+                                          (0, 0, 0, 1), physicsClientId=cid)
+        views = []
+        for name, (target, distance, yaw, pitch, fov) in RENDER_VIEWS.items():
+            p.changeVisualShape(self._wall, -1, rgbaColor=CONTAINMENT_RGBA[:3] + (float(name != "side"),),
+                                physicsClientId=cid)
+            view = p.computeViewMatrixFromYawPitchRoll(target, distance, yaw, pitch, 0.0, 2,
+                                                       physicsClientId=cid)
+            proj = p.computeProjectionMatrixFOV(fov, width / height, 0.01, 2.0, physicsClientId=cid)
+            img = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER,
+                                   physicsClientId=cid)[2]
+            views.append(np.asarray(img, dtype=np.uint8).reshape(height, width, 4)[:, :, :3])
+        p.changeVisualShape(self._wall, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
+        k = bisect.bisect_right(self._goal_times, t)
+        distance = np.linalg.norm(self.cube_state()[0] - goal[:3])
+        caption = (f"t = {t / 1000:6.2f} s   goal {k} of {len(self._goal_times)}   cube to goal "
+                   f"{distance * 100:5.1f} cm   score so far {self._score:,.0f}")
+        return _captioned(np.concatenate(views, axis=1), caption)
 
     def close(self):
         if getattr(self, "_cid", None) is not None and p.isConnected(self._cid):
@@ -743,6 +796,7 @@ class CubeTrajectoryEnv(gym.Env):
                                     basePosition=[0, 0, 0], baseOrientation=[0, 0, 0, 1],
                                     physicsClientId=cid)
             p.changeVisualShape(box, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
+            self._wall = box  # its colour: render's side view leaves it out
         p.setJointMotorControlArray(bodyUniqueId=fid, jointIndices=JOINTS,
                                     controlMode=p.VELOCITY_CONTROL, targetVelocities=[0] * 9,
                                     forces=[0] * 9, physicsClientId=cid)
@@ -777,12 +831,13 @@ class CubeTrajectoryEnv(gym.Env):
         for group in np.array_split(np.arange(len(pieces)), FAST_RING_BODIES):
             obj = _cached_file("containment_ring.obj", _obj_text([pieces[i] for i in group]))
             col = p.createCollisionShape(shapeType=p.GEOM_MESH, fileName=str(obj), physicsClientId=cid)
-            p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1, useMaximalCoordinates=1,
-                              physicsClientId=cid)
+            piece = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1,
+                                      useMaximalCoordinates=1, physicsClientId=cid)
+            p.changeVisualShape(piece, -1, rgbaColor=(0, 0, 0, 0), physicsClientId=cid)  # not drawn
         vis = p.createVisualShape(shapeType=p.GEOM_MESH, fileName=CONTAINMENT_STL, rgbaColor=CONTAINMENT_RGBA,
                                   physicsClientId=cid)
-        p.createMultiBody(baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis, useMaximalCoordinates=1,
-                          physicsClientId=cid)
+        self._wall = p.createMultiBody(baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis,
+                                       useMaximalCoordinates=1, physicsClientId=cid)
 
     def _load_cube(self, pos, orn):
         kwargs = {"globalScaling": self._cube_scale} if self._cube_scale != 1.0 else {}
@@ -878,6 +933,57 @@ RING_SLOPE_MIN_R, RING_SLOPE_MIN_Z = 0.2005, 0.028  # slope: from the wall top o
 RRC2021_TIP_MASS = 0.031
 RRC2021_TIP_INERTIA = RRC2021_TIP_MASS / 12.0 * (0.01**2 + 0.01**2)
 CACHE_DIR = pathlib.Path(tempfile.gettempdir()) / "trifinger_env_cache"
+
+
+# --------------------------------------------------------------------------------------------------
+# Rendering: the goal marker, the caption, videos
+# --------------------------------------------------------------------------------------------------
+
+
+def _goal_marker(cid):
+    """A visual-only green wire cube of the cube's width (its 12 edges), no collision shape."""
+    half, edges, frames = CUBE_WIDTH / 2, [], []
+    for axis in range(3):
+        for a, b in itertools.product((-half, half), repeat=2):
+            extent = [MARKER_EDGE / 2] * 3
+            extent[axis] = half + MARKER_EDGE / 2
+            centre = [a, b]
+            centre.insert(axis, 0.0)
+            edges.append(extent)
+            frames.append(centre)
+    vis = p.createVisualShapeArray(shapeTypes=[p.GEOM_BOX] * 12, halfExtents=edges,
+                                   visualFramePositions=frames, physicsClientId=cid)
+    marker = p.createMultiBody(baseVisualShapeIndex=vis, physicsClientId=cid)
+    p.changeVisualShape(marker, -1, rgbaColor=(0.1, 0.9, 0.1, 1.0), physicsClientId=cid)
+    return marker
+
+
+def _captioned(image, text):
+    """image (H, W, 3) with a CAPTION_HEIGHT px dark bar below it holding `text`."""
+    from PIL import Image, ImageDraw, ImageFont  # Pillow: a dependency of matplotlib
+
+    bar = Image.new("RGB", (image.shape[1], CAPTION_HEIGHT), (20, 20, 20))
+    ImageDraw.Draw(bar).text((8, 3), text, fill=(235, 235, 235), font=ImageFont.load_default(size=14))
+    return np.concatenate([image, np.asarray(bar)], axis=0)
+
+
+def save_video(frames, path, fps=VIDEO_FPS):
+    """Write render() frames taken at ``fps`` to ``path``: a looping .gif, an .mp4, or a .png still of
+    STILL_FRAMES of them spread evenly over the recording (the last at its end), STILL_COLUMNS a row.
+    Returns what it wrote, in words."""
+    import imageio.v2 as imageio
+
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix == ".png":
+        picks = [len(frames) * (i + 1) // STILL_FRAMES - 1 for i in range(STILL_FRAMES)]
+        rows = [np.concatenate([frames[i] for i in picks[j:j + STILL_COLUMNS]], axis=1)
+                for j in range(0, len(picks), STILL_COLUMNS)]
+        imageio.imwrite(path, np.concatenate(rows, axis=0))
+        return "a still at " + ", ".join(f"{i / fps:g}" for i in picks) + " s"
+    timing = {"duration": 1000 / fps, "loop": 0} if suffix == ".gif" else {"fps": fps}
+    imageio.mimsave(path, frames, **timing)
+    return f"{len(frames) / fps:g} s"
 
 
 def _tip_inertial_2021():

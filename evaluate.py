@@ -55,11 +55,12 @@ ROOT = Path(__file__).resolve().parent
 PRETRAINED = ROOT / "pretrained" / "position.pt"
 RRC_AGENT_STEPS = env.RRC_EPISODE_LENGTH // env.STEP_SIZE  # 2400 actions: one RRC 2021 episode
 QUICK_EPISODES, QUICK_AGENT_STEPS = 2, 400  # --quick: 2 trajectories of 400 actions
+MAIN_JOB_SEED = 3  # no CKPT: trajectory 1 of this seed starts with a goal 8.7 cm up: the clip shows a lift
 
 
 # == The RRC 2021 protocol: one episode ======================================================
 def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agent_steps=RRC_AGENT_STEPS,
-                physics="official", render_steps=0, render_every=2, env_kwargs=None, on_steps=None):
+                physics="official", render_steps=0, env_kwargs=None, on_steps=None):
     """Run one RRC 2021 episode of ``policy(obs) -> action`` on the goal ``trajectory``.
 
     Returns dict(score = sum of info["rrc_score"], steps, random_steps[, for pro: rrc2020_score and
@@ -74,7 +75,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     totals = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
     frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
-        if k < render_steps and k % render_every == 0:
+        if k < render_steps and k % env.VIDEO_EVERY == 0:
             frames.append(e.render())
         if heuristic is not None and heuristic.take_random():
             action = rng.uniform(e.action_space.low, e.action_space.high).astype(np.float32)
@@ -144,8 +145,8 @@ def run_train_episode(policy, task, *, seed=0, physics="official", start="train"
     pos_error (means over the steps), lifted_any / lifted_last (info['lifted']: the cube centre above
     env.LIFT_HEIGHT at some step / at the last step), airborne_any / airborne_last (info['airborne']:
     its lowest corner above env.AIRBORNE_CLEARANCE, so a cube tipped onto an edge or corner does not
-    count) and score (summed RRC cost, Eq. 1).
-    """
+    count), score (summed RRC cost, Eq. 1), start (the cube's start position and quaternion) and
+    trajectory (the episode's goals, [(t, goal)]: evaluate() writes it as JSON lists)."""
     e = env.make(task, physics=physics, noisy_reset=start == "train")
     obs, _ = e.reset(seed=seed)
     score, xy, pos, lifted, airborne = 0.0, [], [], [], []
@@ -159,7 +160,9 @@ def run_train_episode(policy, task, *, seed=0, physics="official", start="train"
         if on_steps is not None:
             on_steps(1)
     e.close()
-    return {"success": info["is_success"], "xy_success": info["xy_success"], "xy_error": float(np.mean(xy)),
+    return {"start": [float(x) for part in e.unwrapped.initial_cube_pose for x in part],
+            "trajectory": e.unwrapped.trajectory,
+            "success": info["is_success"], "xy_success": info["xy_success"], "xy_error": float(np.mean(xy)),
             "pos_error": float(np.mean(pos)), "lifted_any": max(lifted), "lifted_last": lifted[-1],
             "airborne_any": max(airborne), "airborne_last": airborne[-1], "score": score, "steps": len(xy)}
 
@@ -189,20 +192,26 @@ class StuckHeuristic:
 
 
 # == Policies, trajectories, many episodes in parallel =======================================
-def checkpoint_task(path, task=None, goal_only=False):
-    """The task to evaluate checkpoint ``path`` on: ``task``, else the checkpoint's own.
-
-    ddpg.load_checkpoint refuses (UsageError) a bad file or one of another task; ``goal_only`` allows
-    a position checkpoint on the Pro task (it then sees only the goal's xyz: Table 4's TEACHER).
-    """
+def checkpoint_spec(path, task=None, goal_only=False):
+    """(task, spec) for checkpoint ``path`` on ``task`` (default: its own). The file is read once,
+    here: spec = ("checkpoint", path, goal_only, weights, identity), and the episode workers act with
+    those weights, so replacing or deleting the file during an evaluation changes nothing. A bad file
+    or one of another task is refused (UsageError); ``goal_only`` allows a position checkpoint on Pro
+    (it then sees only the goal's xyz: Table 4's TEACHER)."""
     accepted = ("pro", "position") if goal_only and task == "pro" else (task or ("position", "pro"))
-    ckpt = ddpg.load_checkpoint(path, task=accepted)  # refuses a bad file before any episode
-    return task or ckpt["task"]
+    ckpt, sha = ddpg.load_checkpoint_sha256(path, task=accepted)
+    identity = {"path": rel(path), "sha256": sha, **{k: ckpt.get(k) for k in ("task", "epoch", "env_steps")}}
+    return task or ckpt["task"], ("checkpoint", str(path), goal_only, ddpg.slim_checkpoint(ckpt), identity)
+
+
+def policy_id(spec):
+    """What an evaluation evaluated: a checkpoint's path, sha256, task, epoch and env steps, or a baseline."""
+    return spec[4] if spec[0] == "checkpoint" else {"policy": spec[0]}
 
 
 def make_policy(spec, rng):
     """``policy(obs) -> action`` from a spec: ("zero",), ("random",), ("scripted",) (kt.ScriptedTeacher)
-    or ("checkpoint", path, goal_only)."""
+    or checkpoint_spec's ("checkpoint", path, goal_only, weights, identity)."""
     if spec[0] == "scripted":
         import kt  # the scripted lift-and-carry controller; it refuses a Pro goal in one sentence
 
@@ -212,16 +221,9 @@ def make_policy(spec, rng):
     if spec[0] == "random":
         high = np.float32(env.ACTION_MAX)  # the bound of the env's float32 action space
         return lambda obs: rng.uniform(-high, high, 9).astype(np.float32)
-    policy = ddpg.Policy.from_checkpoint(spec[1])  # checked by checkpoint_task before the episodes
+    policy = ddpg.Policy.from_checkpoint(spec[3])  # the weights read once by checkpoint_spec
     n = policy.dims["goal"]  # a position policy on Pro (TEACHER) sees the xyz part of the 7-D goals
     return lambda obs: policy({**obs, "desired_goal": obs["desired_goal"][:n]})
-
-
-def trajectories_for(task, n, seed, goal_duration=None):
-    """The first n RRC goal trajectories of seed ``seed`` (env.sample_rrc_trajectory, one numpy
-    Generator in sequence): the same seed gives the same list, and a longer list extends it."""
-    rng = np.random.default_rng(seed)
-    return [env.sample_rrc_trajectory(task, rng, goal_duration) for _ in range(n)]
 
 
 @dataclass
@@ -275,7 +277,7 @@ def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="s
     if s.protocol == "train":  # episodes seeded (s.seed, i): goals and starts drawn by the env
         trajs = [None] * s.episodes
     else:
-        trajs = trajectories_for(task, s.episodes, s.seed, s.goal_duration)
+        trajs = env.rrc_trajectories(task, s.episodes, s.seed, s.goal_duration)
     jobs = [(i, spec, task, s, traj, render_steps if i == 0 else 0) for i, traj in enumerate(trajs)]
     workers = max(1, min(s.workers or len(os.sched_getaffinity(0)), len(jobs)))  # 0: the cores we may use
     bar = progress_bar(len(jobs) * s.agent_steps, desc, "step", file=sys.stderr, disable=not progress)
@@ -293,10 +295,8 @@ def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="s
             results = pending.get()
     bar.update(bar.total - bar.n)
     bar.close()
-    for r, traj in zip(results, trajs):
-        if traj is None:
-            continue
-        r["trajectory"] = [[int(t), [float(x) for x in np.asarray(g).ravel()]] for t, g in traj]
+    for r, traj in zip(results, trajs):  # the goal trajectory as JSON lists [[t, [g...]], ...]
+        r["trajectory"] = [[int(t), [float(x) for x in np.ravel(g)]] for t, g in traj or r["trajectory"]]
     return results
 
 
@@ -347,63 +347,58 @@ def print_evaluation(results, task, spec, s, quick=False):
               f"{total}; drops (airborne cube down while its goal is up): "
               + ", ".join(str(r["drops"]) for r in results))
     if s.stuck:
-        random_steps = ", ".join(str(r["random_steps"]) for r in results)
-        print(f"random steps taken by the stuck heuristic: {random_steps}")
+        print("random steps taken by the stuck heuristic: "
+              + ", ".join(str(r["random_steps"]) for r in results))
     notes = ((QUICK_NOTE, quick), (TRUNC_NOTE, not full and not quick), (FAST_NOTE, s.physics == "fast"))
-    for note, applies in notes:
-        if applies:
-            print(note)
+    for note in (note for note, applies in notes if applies):
+        print(note)
 
 
 def cmd_evaluate(args):
     """Evaluate a checkpoint or a baseline; print the scores and write the JSON and video asked for."""
     s = EvalSettings(**{f.name: getattr(args, f.name) for f in fields(EvalSettings)})
-    video = args.video
     if args.ckpt is None and args.policy is None:  # the README's first command: the shipped policy
-        if PRETRAINED.is_file():
-            print(f"No checkpoint given: evaluating the shipped policy {rel(PRETRAINED)} on 1 trajectory "
-                  "and writing a short video to runs/evaluate/pretrained.gif.")
-            args.ckpt = str(PRETRAINED)
-        else:
-            print(f"No checkpoint given and no shipped policy at {rel(PRETRAINED)} yet, so this evaluates "
-                  "the zero-torque baseline on 1 trajectory instead (train one with `python train.py`).")
-            args.policy = "zero"
+        shipped = PRETRAINED.is_file()
+        args.ckpt, args.policy = (str(PRETRAINED), None) if shipped else (None, "zero")
         s.episodes = 1 if args.episodes == EvalSettings.episodes else args.episodes
-        video = video or "runs/evaluate/pretrained.gif"
+        s.seed = MAIN_JOB_SEED if args.seed == EvalSettings.seed else args.seed
+        args.video = args.video or "runs/evaluate/pretrained.gif"
+        print("No checkpoint given: " + (f"evaluating the shipped policy {rel(PRETRAINED)}" if shipped else
+              "no shipped policy yet (train one with `python train.py`), so the zero-torque baseline") +
+              f" on {s.episodes} trajector{'y' if s.episodes == 1 else 'ies'} of seed {s.seed}, a video of "
+              f"the first in {args.video}.")
     if args.quick:
         s.episodes, s.agent_steps = min(s.episodes, QUICK_EPISODES), min(s.agent_steps, QUICK_AGENT_STEPS)
     if args.ckpt is not None and args.policy is not None:
         raise UsageError("give either a checkpoint or --policy, not both.")
-    if s.episodes < 1 or s.agent_steps < 1:
-        raise UsageError("--episodes and --agent-steps must be at least 1.")
-    if video and Path(video).suffix.lower() not in (".gif", ".mp4"):
-        raise UsageError(f"--video {video}: use a file name ending in .gif or .mp4.")
+    if s.episodes < 1 or s.agent_steps < 1 or not args.video_seconds > 0:
+        raise UsageError("--episodes and --agent-steps must be at least 1, --video-seconds above 0.")
+    if args.video and Path(args.video).suffix.lower() not in env.VIDEO_SUFFIXES:
+        raise UsageError(f"--video {args.video}: use a file name ending in {', '.join(env.VIDEO_SUFFIXES)}.")
     if args.ckpt is not None:
-        task = checkpoint_task(args.ckpt, s.task, goal_only=args.position_goal_only)
-        spec = ("checkpoint", args.ckpt, args.position_goal_only)
+        task, spec = checkpoint_spec(args.ckpt, s.task, goal_only=args.position_goal_only)
     else:
         task, spec = s.task or "position", (args.policy,)
     if s.protocol == "train":
         return evaluate_train_protocol(spec, task, s, args)
-    frames = min(s.agent_steps, args.video_seconds * env.CubeTrajectoryEnv.metadata["render_fps"])
-    results = evaluate(spec, task, s, render_steps=frames if video else 0)
+    steps = min(s.agent_steps, round(args.video_seconds * env.CubeTrajectoryEnv.metadata["render_fps"]))
+    results = evaluate(spec, task, s, render_steps=steps if args.video else 0)
     print_evaluation(results, task, spec, s, quick=args.quick)
     if args.json:  # everything needed to replay: each episode's goal trajectory (t, goal), score, deviations
-        doc = {"policy": describe(spec), "task": task, "seed": s.seed, "physics": s.physics,
-               "simulation": "domain-randomised" if s.dr else "standard", "stuck_heuristic": s.stuck,
-               "simulator_steps_per_episode": s.agent_steps * env.STEP_SIZE,
-               "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
-               "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=1))
-        print(f"wrote {args.json}")
-    if video:
-        import imageio.v2 as imageio
+        write_json(args.json, {
+            "policy": describe(spec), "policy_id": policy_id(spec), "task": task, "seed": s.seed,
+            "physics": s.physics, "simulation": "domain-randomised" if s.dr else "standard",
+            "stuck_heuristic": s.stuck, "simulator_steps_per_episode": s.agent_steps * env.STEP_SIZE,
+            "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
+            "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}})
+    if args.video:
+        print(f"wrote {args.video} ({env.save_video(results[0]['frames'], args.video)} of episode 1)")
 
-        Path(video).parent.mkdir(parents=True, exist_ok=True)  # frames at 10 fps: every 2nd of 20 Hz
-        imageio.mimsave(video, results[0]["frames"], **({"duration": 100, "loop": 0}
-                                                        if video.lower().endswith(".gif") else {"fps": 10}))
-        print(f"wrote {video} ({len(results[0]['frames'])} frames of episode 1, goal marker shown)")
+
+def write_json(path, doc):
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(doc, indent=1))
+    print(f"wrote {path}")
 
 
 def evaluate_train_protocol(spec, task, s, args):
@@ -424,21 +419,16 @@ def evaluate_train_protocol(spec, task, s, args):
           f"{len(results)} episodes of {s.agent_steps} steps (seed {s.seed}); mean +- SE")
     lift = f"cube centre above {env.LIFT_HEIGHT * 100:.1f} cm"
     air = f"lowest corner above {env.AIRBORNE_CLEARANCE * 100:.1f} cm"
-    for k, label, unit in (("success", "3-D success at the last step", ""),
-                           ("xy_success", "xy success at the last step", ""),
-                           ("xy_error", "xy error (mean over steps)", " m"),
-                           ("pos_error", "3-D error (mean over steps)", " m"),
-                           ("lifted_any", f"{lift} at some step", ""),
-                           ("lifted_last", f"{lift} at the last step", ""),
-                           ("airborne_any", f"{air} at some step", ""),
-                           ("airborne_last", f"{air} at the last step", "")):
-        print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{unit}")
+    labels = {"success": "3-D success at the last step", "xy_success": "xy success at the last step",
+              "xy_error": "xy error (mean over steps)", "pos_error": "3-D error (mean over steps)",
+              "lifted_any": f"{lift} at some step", "lifted_last": f"{lift} at the last step",
+              "airborne_any": f"{air} at some step", "airborne_last": f"{air} at the last step"}
+    for k, label in labels.items():  # the errors in m, the rest shares of episodes
+        print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{' m' * k.endswith('error')}")
     if args.json:
-        doc = {"policy": describe(spec), "task": task, "protocol": "train", "start": s.start, "seed": s.seed,
-               "physics": s.physics, "episodes": results, **summary}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=1))
-        print(f"wrote {args.json}")
+        write_json(args.json, {"policy": describe(spec), "policy_id": policy_id(spec), "task": task,
+                               "protocol": "train", "start": s.start, "seed": s.seed, "physics": s.physics,
+                               "episodes": results, **summary})
 
 
 # == The paper's numbers and the runs behind each row of its tables and figures ==============
@@ -552,29 +542,27 @@ class Tables:
 
     def run(self, spec, task, dr=False, n=15):
         """Episodes of a policy spec at the table's scale. Results of checkpoints inside runs_dir are
-        cached beside them (eval-<sim|dr>-<task>-seed0-n<N>-k<steps>.json, keyed by file mtime/size)."""
+        cached beside them (eval-<sim|dr>-<task>-seed0-n<N>-k<steps>.json, keyed by the file's sha256)."""
         episodes, steps = (min(n, QUICK_EPISODES), QUICK_AGENT_STEPS) if self.quick else (n, RRC_AGENT_STEPS)
         s = EvalSettings(episodes=episodes, task=task, dr=dr, workers=self.workers, agent_steps=steps)
         desc = f"{describe(spec)}{' (DR)' if dr else ''}"
         if spec[0] != "checkpoint":
             return evaluate(spec, task, s, progress=self.progress, desc=desc)
         path = Path(spec[1])
-        name = f"eval-{'dr' if dr else 'sim'}-{task}-seed{s.seed}-n{s.episodes}-k{s.agent_steps}.json"
-        cache = path.parent / name
+        cache = path.parent / f"eval-{'dr' if dr else 'sim'}-{task}-seed{s.seed}-n{episodes}-k{steps}.json"
         use_cache = self.runs_dir.resolve() in path.resolve().parents
-        stamp = [path.stat().st_mtime_ns, path.stat().st_size]
-        if use_cache and cache.is_file() and json.loads(cache.read_text()).get("checkpoint_stamp") == stamp:
-            return json.loads(cache.read_text())["episodes"]
-        checkpoint_task(path, task, goal_only=spec[2])
+        doc = json.loads(cache.read_text()) if use_cache and cache.is_file() else {}
+        if doc.get("policy_id", {}).get("sha256") == policy_id(spec)["sha256"]:
+            return doc["episodes"]
         res = evaluate(spec, task, s, progress=self.progress, desc=desc)
         if use_cache:
-            cache.write_text(json.dumps({"checkpoint_stamp": stamp, "episodes": res}))
+            cache.write_text(json.dumps({"policy_id": policy_id(spec), "episodes": res}))
         return res
 
     def episodes(self, preset, seed, task="position", dr=False, n=15):
         """Episode results of one run, or None if the run is missing."""
         path = self.need(preset, seed, "checkpoint.pt")
-        return None if path is None else self.run(("checkpoint", str(path), False), task, dr, n)
+        return None if path is None else self.run(checkpoint_spec(path, task)[1], task, dr, n)
 
     def teacher(self):
         """The KT teacher: the one the KT runs used (their config.json 'teacher'), else the shipped
@@ -585,7 +573,8 @@ class Tables:
     def kt_results(self):
         """{Table 4 method: Pro episodes or None}; TEACHER = the position teacher fed the goal's xyz."""
         teacher = self.teacher()  # first: the KT runs need the teacher
-        res = {"TEACHER": None if teacher is None else self.run(("checkpoint", str(teacher), True), "pro")}
+        spec = None if teacher is None else checkpoint_spec(teacher, "pro", goal_only=True)[1]
+        res = {"TEACHER": None if spec is None else self.run(spec, "pro")}
         res.update({m: self.episodes(preset, KT_SEED, "pro") for m, preset in TABLE4_METHODS.items()})
         return {m: res[m] for m in PAPER["table4"]}
 
@@ -637,7 +626,7 @@ def table1(t: Tables):
     lines += ["Ours (the strategy a policy learns is not chosen; we report our paper-method policy):",
               _row("policy", ("Simulation", "DR simulation*"), 44, 22)]
     if PRETRAINED.is_file():
-        spec = ("checkpoint", str(PRETRAINED), False)
+        spec = checkpoint_spec(PRETRAINED, "position")[1]
         cells = [_ms(_scores(t.run(spec, "position", dr, 10))) for dr in (False, True)]
         lines.append(_row("shipped " + rel(PRETRAINED), cells, 44, 22))
     for seed in SEEDS:
@@ -949,8 +938,10 @@ def paired(a_path, b_path):
     differ = [k for k in PAIRED_SAME if a.get(k) != b.get(k)]
     if len(a["episodes"]) != len(b["episodes"]):
         differ.append("number of episodes")
-    if any(x.get("trajectory") != y.get("trajectory") for x, y in zip(a["episodes"], b["episodes"])):
-        differ.append("goal trajectories")
+    for key, what in (("trajectory", "goal trajectories"), ("start", "cube starts")):
+        if any(x.get(key) != y.get(key) for x, y in zip(a["episodes"], b["episodes"])
+               if key in x and key in y):  # train-protocol files before 2026-12-21 recorded neither
+            differ.append(what)
     if differ:
         raise UsageError(f"{a_path} and {b_path} differ in {', '.join(differ)}, so their episodes are not "
                          "the same; evaluate both with the same --protocol, --task, --seed, --physics and "
@@ -960,8 +951,8 @@ def paired(a_path, b_path):
         raise UsageError(f"{a_path} and {b_path} hold {n} episode each, and a paired SE needs at least 2; "
                          "evaluate both with --episodes 2 or more.")
     how = f"{a.get('protocol', 'rrc')} protocol, {a['physics']} physics, seed {a['seed']}"
-    lines = [f"B {b_path} ({b.get('policy')}) minus A {a_path} ({a.get('policy')}), paired over the same "
-             f"{n} episodes ({how}): mean +- SE"]
+    lines = [f"{side} {path}: {_named(doc)}" for side, path, doc in (("A", a_path, a), ("B", b_path, b))]
+    lines.append(f"B minus A, paired over the same {n} episodes ({how}): mean +- SE")
     for k in PAIRED_KEYS:
         if k not in a["episodes"][0] or k not in b["episodes"][0]:
             continue
@@ -972,6 +963,15 @@ def paired(a_path, b_path):
         lines.append(f"  {k:14s} {mean:+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
                      f"worse on {int(np.sum(d != 0)) - better})")
     return "\n".join(lines)
+
+
+def _named(doc):
+    """What an evaluation file evaluated: its policy_id (path, sha256, epoch, env steps) or policy."""
+    i = doc.get("policy_id") or {}
+    if "sha256" not in i:
+        return f"{i.get('policy') or doc.get('policy')} (no sha256 recorded)"
+    return (f"{i['path']} (sha256 {i['sha256'][:16]}, epoch {i.get('epoch')}, "
+            f"{i.get('env_steps') or 0:,} env steps)")
 
 
 # == Command line ============================================================================
@@ -988,8 +988,8 @@ def parse_args(argv=None):
                                                                   "choices": CHOICES.get(f.name)}
         add("--" + f.name.replace("_", "-"), default=f.default, help=f.metadata["help"], **kind)
     add("--json", help="write every episode (goal trajectory, score, deviations) to this file")
-    add("--video", help="record episode 1 to FILE.gif or FILE.mp4 (CPU renderer, goal shown)")
-    add("--video-seconds", type=int, default=10, help="length of the video clip (default 10)")
+    add("--video", help="record episode 1 (env.render) to FILE.gif / .mp4, or FILE.png: 4 frames to its end")
+    add("--video-seconds", type=float, default=10, help="seconds of episode 1 to record (10; 120: all)")
     add("--position-goal-only", action="store_true",
         help="allow a position policy on --task pro, fed the goal's xyz only (Table 4 TEACHER)")
     add("--table", choices=tuple(TABLES), help="print a paper table beside ours")

@@ -65,6 +65,18 @@ env.py
     -> test_env_lowest_corner_height_is_the_lowest_of_the_eight_corners
   info['airborne']: lowest corner above AIRBORNE_CLEARANCE (a cube tipped onto a corner is not)
     -> test_env_airborne_flag_counts_a_cube_off_the_floor_not_one_tipped_onto_a_corner
+  gymnasium.make(id, **settings) for both tasks: passes check_env, no TimeLimit (the env truncates)
+    -> test_env_gymnasium_make_passes_check_env_for_both_ids
+  gymnasium.make gives env.make's observations, rewards and infos (seed, actions; both physics)
+    -> test_env_gymnasium_make_episode_equals_env_make
+  the wrappers of gymnasium.make keep compute_reward (and relabel_mask, goal_window, reward_bounds)
+    -> test_env_gymnasium_wrappers_keep_compute_reward
+  a bad keyword or value of gymnasium.make gives env.make's one sentence; a second import warns nothing
+    -> test_env_gymnasium_make_bad_settings_give_the_env_make_error,
+       test_env_second_import_registers_once_without_warning
+  render(): two views and a caption (score so far = the sum of info['rrc_score']), physics unchanged;
+  save_video: GIF, MP4, and a PNG still of 4 frames spread evenly to the end
+    -> test_env_render_marker_does_not_change_physics, test_env_save_video_gif_mp4_and_still_frames
 
 her.py
   HER future strategy within goal windows (T_end = window * ceil((t+1)/window))
@@ -190,6 +202,10 @@ evaluate.py
     -> test_evaluate_bad_checkpoint_exits_2_with_one_sentence
   python evaluate.py with no argument evaluates the shipped policy and writes a video
     -> test_evaluate_no_argument_default_writes_a_video
+  the checkpoint is read once: a file replaced during an evaluation changes nothing; every result
+  JSON names its policy (path, sha256, epoch, env steps); --paired names both and checks the starts
+    -> test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file,
+       test_evaluate_paired_differences_by_hand
 
 README
   every command it shows names existing paths and parses
@@ -203,6 +219,8 @@ README
 
 import copy
 import csv
+import hashlib
+import importlib.util
 import io
 import json
 import math
@@ -373,18 +391,45 @@ def test_env_negative_control_float64_torques_diverge(monkeypatch):
     assert not np.array_equal(ours, ref)
 
 
-def test_env_render_marker_does_not_change_physics():
+@pytest.mark.parametrize("physics", ["official", "fast"])
+def test_env_render_marker_does_not_change_physics(physics):
+    """render() (two views, goal wire cube, the side view without the wall) leaves the physics as an
+    env that never renders; it restores the wall's colour; its caption's score is the sum of the
+    steps' info['rrc_score']."""
     acts = _env_actions(3, 6)
-    a, b = env.make("pro", reset_mode="exact"), env.make("pro", reset_mode="exact")
+    a, b = (env.make("pro", reset_mode="exact", physics=physics) for _ in range(2))
     a.reset(seed=5)
     b.reset(seed=5)
+    score = 0.0
     for act in acts:
         img = a.render()
         a.step(act)
-        b.step(act)
+        score += b.step(act)[4]["rrc_score"]
         assert np.array_equal(a.cube_state()[0], b.cube_state()[0])
         assert np.array_equal(a.robot_state()[0], b.robot_state()[0])
-    assert img.shape == (240, 320, 3) and img.dtype == np.uint8 and img.std() > 5
+    (w, h), u = env.VIEW_SIZE, a.unwrapped
+    assert img.shape == (h + env.CAPTION_HEIGHT, 2 * w, 3) and img.dtype == np.uint8
+    assert img[:h, :w].std() > 5 and img[:h, w:].std() > 5 and not np.array_equal(img[:h, :w], img[:h, w:])
+    caption = img[h:]
+    assert caption.max() > 200 and np.median(caption) < 40  # light text on a dark bar
+    wall = pybullet.getVisualShapeData(u._wall, physicsClientId=u._cid)[0][7]
+    assert np.allclose(wall, env.CONTAINMENT_RGBA) and u._score == score
+
+
+def test_env_save_video_gif_mp4_and_still_frames(tmp_path):
+    """save_video: a GIF of every frame at VIDEO_FPS (100 ms each), an MP4, and a PNG still of the
+    frames at indices 10 (i + 1) // 4 - 1 = 1, 4, 6, 9 of 10, two a row, hand-computed."""
+    import imageio.v2 as imageio
+
+    frames = [np.full((8, 12, 3), 20 * k, np.uint8) for k in range(10)]
+    assert env.save_video(frames, tmp_path / "a.gif") == "1 s"
+    gif = imageio.mimread(tmp_path / "a.gif")
+    assert len(gif) == 10 and [int(f[..., :3].mean()) for f in gif] == [20 * k for k in range(10)]
+    assert env.save_video(frames, tmp_path / "a.mp4") == "1 s" and (tmp_path / "a.mp4").stat().st_size > 0
+    assert env.save_video(frames, tmp_path / "a.png") == "a still at 0.1, 0.4, 0.6, 0.9 s"
+    still = imageio.imread(tmp_path / "a.png")
+    assert still.shape == (16, 24, 3)
+    assert [still[y, x, 0] for y, x in ((0, 0), (0, 12), (8, 0), (8, 12))] == [20, 80, 120, 180]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -866,6 +911,105 @@ def test_env_bad_physics_and_robot_values_give_one_sentence(key, value, choices)
     msg = str(err.value)
     assert msg.startswith(f"{key}={value!r}") and choices in msg
     assert msg.endswith(".") and msg.count(". ") == 0 and "\n" not in msg
+
+
+# ------------------------------------------------------------------------------------------------
+# the tasks as registered Gymnasium ids (issue 41)
+# ------------------------------------------------------------------------------------------------
+
+
+def _env_wrapper_names(e):
+    names = []
+    while e is not e.unwrapped:
+        names.append(type(e).__name__)
+        e = e.env
+    return names
+
+
+def test_env_gymnasium_make_passes_check_env_for_both_ids():
+    assert env.GYM_IDS == {"position": "TriFingerMoveCubeOnTrajectory-v0",
+                           "pro": "TriFingerMoveCubeOnTrajectoryPro-v0"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # check_env warns about the wrappers and the infinite obs bounds
+        for task, gym_id in env.GYM_IDS.items():
+            e = gym.make(gym_id, reward="sparse", physics="fast")
+            check_env(e, skip_render_check=True)
+            assert e.unwrapped.settings == env.EnvSettings(task=task, reward="sparse", physics="fast")
+            # gymnasium.make adds the env checker and the order enforcer, no TimeLimit: the env truncates
+            assert _env_wrapper_names(e) == ["OrderEnforcing", "PassiveEnvChecker"]
+            assert e.spec.max_episode_steps is None
+    e = gym.make(env.GYM_IDS["position"], episode_steps=7, physics="fast")
+    e.reset(seed=0)
+    truncated = [e.step(np.zeros(9, dtype=np.float32))[3] for _ in range(7)]
+    assert truncated == [False] * 6 + [True]
+    rrc = gym.make(env.GYM_IDS["pro"], mode="rrc", render_mode="rgb_array")
+    assert rrc.unwrapped.max_steps == 2400 and rrc.render_mode == "rgb_array"
+
+
+@pytest.mark.parametrize("physics", env.PHYSICS_CHOICES)
+@pytest.mark.parametrize("task", env.TASKS)
+def test_env_gymnasium_make_episode_equals_env_make(task, physics):
+    """A whole 90-step training episode, same seed and actions: every observation key, reward,
+    terminated / truncated flag and info value of gymnasium.make equals env.make's, and the env
+    checker it adds warns about nothing."""
+    raw = env.make(task, physics=physics)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        wrapped = gym.make(env.GYM_IDS[task], physics=physics)
+        results = [(raw.reset(seed=5), wrapped.reset(seed=5))]
+        results += [(raw.step(a), wrapped.step(a)) for a in _env_actions(5, 90)]
+    assert [str(w.message) for w in caught] == []
+    for ours, theirs in results:
+        (obs, *rest, info), (obs_w, *rest_w, info_w) = ours, theirs
+        assert obs.keys() == obs_w.keys() and all(np.array_equal(obs[k], obs_w[k]) for k in obs)
+        assert rest == rest_w and all(type(a) is type(b) for a, b in zip(rest, rest_w))
+        assert info.keys() == info_w.keys() and all(np.array_equal(info[k], info_w[k]) for k in info)
+    assert [r[0][3] for r in results[1:]] == [False] * 89 + [True]  # truncated at step 90, by the env
+
+
+def test_env_gymnasium_wrappers_keep_compute_reward():
+    """compute_reward, relabel_mask, goal_window and reward_bounds through the wrappers of
+    gymnasium.make (env.unwrapped and get_wrapper_attr, as SB3's HerReplayBuffer reads them) equal
+    the raw env's, for every reward on batches and single goals."""
+    rng = np.random.default_rng(0)
+    for task, gym_id in env.GYM_IDS.items():
+        for reward in env.REWARDS:
+            raw, e = env.make(task, reward=reward), gym.make(gym_id, reward=reward)
+            goals = np.stack([env.sample_goal(task, rng) for _ in range(24)]).reshape(2, 12, -1)
+            achieved = goals + rng.normal(0, 0.02, goals.shape)
+            for ag, g in ((achieved, goals), (achieved[0, 0], goals[0, 0])):
+                want = raw.compute_reward(ag, g, None)
+                for fn in (e.unwrapped.compute_reward, e.get_wrapper_attr("compute_reward")):
+                    got = fn(ag, g, None)
+                    assert np.array_equal(got, want) and type(got) is type(want)
+            for name in ("relabel_mask", "goal_window", "reward_bounds"):
+                assert np.array_equal(e.get_wrapper_attr(name), getattr(raw, name))
+
+
+@pytest.mark.parametrize("bad", [{"episode_len": 5}, {"physics": "turbo"}, {"reward": "dense"},
+                                 {"episode_steps": 0}])
+def test_env_gymnasium_make_bad_settings_give_the_env_make_error(bad):
+    with pytest.raises(ValueError) as ours:
+        env.make("position", **bad)
+    with pytest.raises(ValueError) as theirs:
+        gym.make(env.GYM_IDS["position"], **bad)
+    assert str(theirs.value) == str(ours.value)
+    with pytest.raises(ValueError) as render:
+        gym.make(env.GYM_IDS["pro"], render_mode="human")
+    assert str(render.value) == "render_mode='human' is not supported; use one of None, 'rgb_array'."
+
+
+def test_env_second_import_registers_once_without_warning():
+    """env.py executed again (a second copy of the module, as importlib.reload does) keeps the first
+    registration and warns nothing (gymnasium.register warns when it overrides an id)."""
+    specs = {gym_id: gym.spec(gym_id) for gym_id in env.GYM_IDS.values()}
+    loader = importlib.util.spec_from_file_location("env_second_import", env.__file__)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        loader.loader.exec_module(importlib.util.module_from_spec(loader))
+    assert [str(w.message) for w in caught] == []
+    assert {gym_id: gym.spec(gym_id) for gym_id in env.GYM_IDS.values()} == specs
+    assert gym.spec(env.GYM_IDS["pro"]).entry_point == "env:gym_make"
 
 
 # ================================================================================================
@@ -2837,7 +2981,7 @@ def test_evaluate_pure_cost_on_full_schedule_equals_official():
 
 
 def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
-    traj = evaluate.trajectories_for("position", 1, 11)[0]
+    traj = env.rrc_trajectories("position", 1, 11)[0]
     assert [t for t, _ in traj] == [0] + list(range(30000, 120000, 10000))
     official_traj = [(ti, g.tolist()) for ti, g in traj]
     t = np.arange(mcot.EPISODE_LENGTH + 1)
@@ -2859,9 +3003,9 @@ def test_evaluate_goal_schedule_changes_exactly_at_rrc_times():
 
 @pytest.mark.slow
 def test_evaluate_same_seed_same_trajectories():
-    a = evaluate.trajectories_for("pro", 3, 5)
-    b = evaluate.trajectories_for("pro", 4, 5)
-    c = evaluate.trajectories_for("pro", 3, 6)
+    a = env.rrc_trajectories("pro", 3, 5)
+    b = env.rrc_trajectories("pro", 4, 5)
+    c = env.rrc_trajectories("pro", 3, 6)
     for x, y in zip(a, b):
         assert all(tx == ty and np.array_equal(gx, gy) for (tx, gx), (ty, gy) in zip(x, y))
     assert not np.array_equal(a[0][0][1], c[0][0][1])
@@ -2902,6 +3046,9 @@ def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, st
         assert ep["pos_error"] == pytest.approx(np.linalg.norm(d, axis=1).mean(), abs=1e-3)  # z settles
         assert ep["success"] == float(np.linalg.norm(d[-1]) <= 0.02) and ep["steps"] == 90
         assert ep["lifted_any"] == ep["lifted_last"] == ep["airborne_any"] == ep["airborne_last"] == 0.0
+        assert ep["start"] == [*p0, *e.unwrapped.initial_cube_pose[1]]  # what --paired compares
+        goals_of = [(t, list(g)) for t, g in e.unwrapped.trajectory]
+        assert [(t, list(g)) for t, g in ep["trajectory"]] == goals_of
     out = tmp_path / "train.json"
     args = ["--policy", "zero", "--protocol", "train", "--start", start, "--episodes", "3", "--seed", "2",
             "--workers", "1", "--physics", "fast", "--json", str(out)]
@@ -2911,6 +3058,8 @@ def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, st
     zero = [evaluate.run_train_episode(lambda o: np.zeros(9, np.float32), "position", physics="fast",
                                        seed=int(np.random.SeedSequence([2, i]).generate_state(1)[0]),
                                        start=start) for i in range(3)]
+    for written, direct in zip(doc["episodes"], zero):  # the goals written as JSON lists
+        assert written.pop("trajectory") == [[t, list(g)] for t, g in direct.pop("trajectory")]
     assert doc["episodes"] == zero
     for k in evaluate.TRAIN_KEYS:
         x = np.array([ep[k] for ep in zero])
@@ -2941,32 +3090,76 @@ def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
     d = 0,+1,0,-1 (mean 0, sd sqrt(2/3), SE sqrt(2/3)/2 = 0.4082; better on 1, worse on 1); score
     A -10,-20,-30,-40 / B -8,-20,-26,-46 gives d = +2,0,+4,-6 (mean 0, sd sqrt(56/3), SE 2.1602);
     xy_error A 0.05 each / B 0.04,0.05,0.06,0.03 gives d = -0.01,0,+0.01,-0.02 (lower is better:
-    better on 2, worse on 1). A file of another seed, a missing file, a file with no episodes and
+    better on 2, worse on 1). Both sides are named (path, sha256, epoch, env steps where recorded). A
+    file of another seed, one whose cube starts differ, a missing file, a file with no episodes and
     two 1-episode files (no SE) are refused in one sentence, exit 2."""
     def doc(success, score, xy_error, seed=0):
-        eps = [{"success": a, "score": b, "xy_error": c} for a, b, c in zip(success, score, xy_error)]
+        eps = [{"success": a, "score": b, "xy_error": c, "start": [0.01 * i, 0, 0.0325, 0, 0, 0, 1]}
+               for i, (a, b, c) in enumerate(zip(success, score, xy_error))]
         return {"policy": "p", "task": "position", "protocol": "train", "start": "train", "seed": seed,
                 "physics": "official", "episodes": eps}
     a = doc([1, 0, 0, 1], [-10, -20, -30, -40], [0.05] * 4)
+    a["policy_id"] = {"path": "runs/x/checkpoint.pt", "sha256": "0123456789abcdef" * 4, "task": "position",
+                      "epoch": 7, "env_steps": 79200}
     b = doc([1, 1, 0, 0], [-8, -20, -26, -46], [0.04, 0.05, 0.06, 0.03])
+    moved = json.loads(json.dumps(b))
+    moved["episodes"][2]["start"][0] += 1e-9
     one = {**a, "episodes": a["episodes"][:1]}
+    one_b = {**b, "episodes": b["episodes"][:1]}
     for name, d in (("a.json", a), ("b.json", b), ("other.json", {**b, "seed": 1}), ("empty.json", {}),
-                    ("one.json", one), ("one-b.json", {**b, "episodes": b["episodes"][:1]})):
+                    ("moved.json", moved), ("one.json", one), ("one-b.json", one_b)):
         (tmp_path / name).write_text(json.dumps(d))
     assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
-    rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines()[1:]}
+    out = capsys.readouterr().out.splitlines()
+    named = "runs/x/checkpoint.pt (sha256 0123456789abcdef, epoch 7, 79,200 env steps)"
+    assert out[0] == f"A {tmp_path / 'a.json'}: {named}"
+    assert out[1] == f"B {tmp_path / 'b.json'}: p (no sha256 recorded)"
+    rows = {line.split()[0]: line.split() for line in out[3:]}
     assert set(rows) == {"success", "score", "xy_error"}  # only the measures both files hold
     assert rows["success"][1:4] == ["+0.0000", "+-", f"{math.sqrt(2 / 3) / 2:.4f}"]
     assert rows["score"][1:4] == ["+0.0000", "+-", f"{math.sqrt(56 / 3) / 2:.4f}"]
     assert rows["xy_error"][1] == "-0.0050" and "better on 2 of 4, worse on 1)" in " ".join(rows["xy_error"])
     assert "better on 1 of 4, worse on 1)" in " ".join(rows["success"])
-    for bad, word in (("other.json", "seed"), ("missing.json", "missing.json"), ("empty.json", "empty.json")):
+    for bad, word in (("other.json", "seed"), ("moved.json", "cube starts"), ("missing.json", "missing.json"),
+                      ("empty.json", "empty.json")):
         assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / bad)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and word in err[0] and err[0].endswith(".")
     assert evaluate.main(["--paired", str(tmp_path / "one.json"), str(tmp_path / "one-b.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "at least 2" in err[0] and err[0].endswith(".")
+
+
+@pytest.mark.slow
+def test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file(tmp_path, monkeypatch):
+    """An evaluation on 2 workers whose checkpoint file is replaced by another policy's once the first
+    episode has started (every episode job overwrites it before it runs) gives the same per-episode
+    results as an undisturbed evaluation of the original, and its JSON names the original's sha256;
+    negative control: the other policy's own evaluation differs on those episodes."""
+    ckpt, other = tmp_path / "policy.pt", evaluate.ROOT / "pretrained" / "position-pusher.pt"
+    shutil.copy(evaluate.PRETRAINED, ckpt)
+    sha256 = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+
+    def run(path, name):
+        out = tmp_path / name
+        assert evaluate.main([str(path), "--protocol", "train", "--episodes", "4", "--seed", "3",
+                              "--workers", "2", "--json", str(out)]) == 0
+        return json.loads(out.read_text())
+
+    undisturbed, of_other = run(ckpt, "undisturbed.json"), run(other, "other.json")
+    original_episode = evaluate.run_train_episode
+
+    def replace_then_run(*args, **kwargs):  # runs in the forked episode worker
+        shutil.copy(other, ckpt)
+        return original_episode(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "run_train_episode", replace_then_run)
+    disturbed = run(ckpt, "disturbed.json")
+    assert hashlib.sha256(ckpt.read_bytes()).digest() != bytes.fromhex(sha256)  # it was replaced
+    assert disturbed["episodes"] == undisturbed["episodes"]
+    assert disturbed["policy_id"] == undisturbed["policy_id"]
+    assert disturbed["policy_id"]["sha256"] == sha256 and disturbed["policy_id"]["epoch"] == 108
+    assert [e["xy_error"] for e in of_other["episodes"]] != [e["xy_error"] for e in undisturbed["episodes"]]
 
 
 def test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails():
@@ -3015,10 +3208,10 @@ def _evaluate_fake_run(runs, name, scores, epochs=3, task="position", extra=None
     folder = runs / name
     folder.mkdir(parents=True)
     ck = folder / "checkpoint.pt"
-    ck.write_bytes(b"not used: the cached evaluation below matches this file's stamp")
-    stamp = [ck.stat().st_mtime_ns, ck.stat().st_size]
+    _evaluate_write_ckpt(ck, task)  # read, but not evaluated: the cache below names its sha256
+    sha256 = hashlib.sha256(ck.read_bytes()).hexdigest()
     eps = [{"index": i, "score": s, **(extra or {})} for i, s in enumerate(scores)]
-    (folder / f"eval-sim-{task}-seed0-n15-k2400.json").write_text(json.dumps({"checkpoint_stamp": stamp,
+    (folder / f"eval-sim-{task}-seed0-n15-k2400.json").write_text(json.dumps({"policy_id": {"sha256": sha256},
                                                                                "episodes": eps}))
     (folder / "config.json").write_text(json.dumps({"epochs": epochs, **(config or {})}))
     with open(folder / "progress.csv", "w") as f:
@@ -3064,13 +3257,13 @@ def test_evaluate_bad_checkpoint_exits_2_with_one_sentence(tmp_path):
     pos = tmp_path / "position.pt"
     _evaluate_write_ckpt(pos, "position")
     with pytest.raises(ddpg.UsageError, match=r"trained on 'position', not on 'pro'"):
-        evaluate.checkpoint_task(pos, "pro")
+        evaluate.checkpoint_spec(pos, "pro")
     assert evaluate.main([str(pos), "--task", "pro"]) == 2
     pro = tmp_path / "pro.pt"
     _evaluate_write_ckpt(pro, "pro")
     assert evaluate.main([str(pro), "--task", "position"]) == 2
     # the same position checkpoint runs on its own task, and on Pro only as an xyz-only teacher
-    assert evaluate.checkpoint_task(pos) == "position"
+    assert evaluate.checkpoint_spec(pos)[0] == "position"
     assert evaluate.main([str(pos), "--task", "pro", "--position-goal-only", "--episodes", "1",
                           "--agent-steps", "3", "--workers", "1"]) == 0
 
