@@ -170,19 +170,6 @@ GOAL_XY_RADIUS = ARENA_RADIUS - CUBE_3D_RADIUS  # 0.138708 m
 MIN_HEIGHT = CUBE_WIDTH / 2  # 0.0325
 MAX_HEIGHT = 0.1  # d_h of Eq. 1
 RRC_EPISODE_LENGTH = 120_000  # move_cube_on_trajectory.EPISODE_LENGTH
-
-# render(): two views side by side above a caption; save_video writes them
-VIEW_SIZE = (320, 240)  # px per view
-RENDER_VIEWS = {  # camera target (m), distance (m), yaw, pitch, vertical field of view (deg)
-    "above": ((0.0, 0.0, 0.03), 0.42, 0.0, -62.0, 50.0),  # over the wall, between the finger links
-    "side": ((0.0, 0.0, 0.06), 0.45, 30.0, -8.0, 40.0),  # at table height: how high the cube is
-}
-CAPTION_HEIGHT = 22  # px
-MARKER_EDGE = 0.002  # m: thickness of the goal's wire cube (a solid marker would hide the cube)
-VIDEO_EVERY = 2  # agent steps per video frame
-VIDEO_FPS = 1000 // STEP_SIZE // VIDEO_EVERY  # 10 frames per second of episode time (20 Hz control)
-VIDEO_SUFFIXES = (".gif", ".mp4", ".png")  # save_video: an animation, or a still of STILL_FRAMES frames
-STILL_FRAMES, STILL_COLUMNS = 4, 2
 RRC_FIRST_GOAL_DURATION = 30_000
 RRC_GOAL_DURATION = 10_000
 # The official RRC 2021 start: move_cube_on_trajectory.INITIAL_CUBE_POSITION = (0, 0, 0.0325), a python
@@ -207,6 +194,19 @@ DR_JOINT_NOISE = 0.005  # rad and rad/s, uniform, on q and dq of the observation
 DR_TORQUE_NOISE = 0.01  # Nm, uniform, on the torque of the observation
 DR_CAMERA_POS_NOISE = 0.002  # m, uniform, per camera frame
 DR_CAMERA_ORI_NOISE = 0.1  # rad, uniform ZYX Euler angles, per camera frame
+
+# render(): two views side by side above a caption; save_video writes them
+VIEW_SIZE = (320, 240)  # px per view
+RENDER_VIEWS = {  # camera target (m), distance (m), yaw, pitch, vertical field of view (deg)
+    "above": ((0.0, 0.0, 0.03), 0.42, 0.0, -62.0, 50.0),  # over the wall, between the finger links
+    "side": ((0.0, 0.0, 0.06), 0.45, 30.0, -8.0, 40.0),  # at table height: how high the cube is
+}
+CAPTION_HEIGHT = 32  # px: 240 + 32 = 17 x 16, the macro block of imageio's MP4 writer
+MARKER_EDGE = 0.002  # m: thickness of the goal's wire cube (a solid marker would hide the cube)
+VIDEO_EVERY = 2  # agent steps per video frame
+VIDEO_FPS = 1000 // STEP_SIZE // VIDEO_EVERY  # 10 frames per second of episode time (20 Hz control)
+VIDEO_SUFFIXES = (".gif", ".mp4", ".png")  # save_video: an animation, or a still of STILL_FRAMES frames
+STILL_FRAMES, STILL_COLUMNS = 4, 2
 
 
 def _check_choice(name, value, choices):
@@ -963,7 +963,7 @@ def _captioned(image, text):
     from PIL import Image, ImageDraw, ImageFont  # Pillow: a dependency of matplotlib
 
     bar = Image.new("RGB", (image.shape[1], CAPTION_HEIGHT), (20, 20, 20))
-    ImageDraw.Draw(bar).text((8, 3), text, fill=(235, 235, 235), font=ImageFont.load_default(size=14))
+    ImageDraw.Draw(bar).text((8, 8), text, fill=(235, 235, 235), font=ImageFont.load_default(size=14))
     return np.concatenate([image, np.asarray(bar)], axis=0)
 
 
@@ -976,7 +976,7 @@ def save_video(frames, path, fps=VIDEO_FPS):
     pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
     suffix = pathlib.Path(path).suffix.lower()
     if suffix == ".png":
-        picks = [len(frames) * (i + 1) // STILL_FRAMES - 1 for i in range(STILL_FRAMES)]
+        picks = [max(0, len(frames) * (i + 1) // STILL_FRAMES - 1) for i in range(STILL_FRAMES)]
         rows = [np.concatenate([frames[i] for i in picks[j:j + STILL_COLUMNS]], axis=1)
                 for j in range(0, len(picks), STILL_COLUMNS)]
         imageio.imwrite(path, np.concatenate(rows, axis=0))

@@ -381,7 +381,7 @@ def cmd_evaluate(args):
         task, spec = s.task or "position", (args.policy,)
     if s.protocol == "train":
         return evaluate_train_protocol(spec, task, s, args)
-    steps = min(s.agent_steps, round(args.video_seconds * env.CubeTrajectoryEnv.metadata["render_fps"]))
+    steps = min(s.agent_steps, max(1, round(args.video_seconds * env.VIDEO_FPS)) * env.VIDEO_EVERY)
     results = evaluate(spec, task, s, render_steps=steps if args.video else 0)
     print_evaluation(results, task, spec, s, quick=args.quick)
     if args.json:  # everything needed to replay: each episode's goal trajectory (t, goal), score, deviations
