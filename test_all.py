@@ -3133,17 +3133,18 @@ def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
 @pytest.mark.slow
 def test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file(tmp_path, monkeypatch):
     """An evaluation on 2 workers whose checkpoint file is replaced by another policy's once the first
-    episode has started (every episode job overwrites it before it runs) gives the same per-episode
-    results as an undisturbed evaluation of the original, and its JSON names the original's sha256;
-    negative control: the other policy's own evaluation differs on those episodes."""
+    episode has started (every episode job overwrites it before it runs, so the third job, at the
+    latest, would read the other policy) gives the same per-episode results as an undisturbed
+    evaluation of the original, and its JSON names the original's sha256; negative control: the
+    other policy's own evaluation differs on those episodes."""
     ckpt, other = tmp_path / "policy.pt", evaluate.ROOT / "pretrained" / "position-pusher.pt"
     shutil.copy(evaluate.PRETRAINED, ckpt)
     sha256 = hashlib.sha256(ckpt.read_bytes()).hexdigest()
 
     def run(path, name):
         out = tmp_path / name
-        assert evaluate.main([str(path), "--protocol", "train", "--episodes", "4", "--seed", "3",
-                              "--workers", "2", "--json", str(out)]) == 0
+        assert evaluate.main([str(path), "--protocol", "train", "--episodes", "3", "--seed", "3",
+                              "--workers", "2", "--physics", "fast", "--json", str(out)]) == 0
         return json.loads(out.read_text())
 
     undisturbed, of_other = run(ckpt, "undisturbed.json"), run(other, "other.json")
