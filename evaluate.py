@@ -272,12 +272,9 @@ def _episode_job(i, spec, task, s, trajectory, render_steps, on_steps=_count_ste
 
 
 def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="steps"):
-    """Evaluate a policy spec on s.episodes seeded trajectories, in parallel; returns a list of
-    episode dicts (in trajectory order) with the trajectory added. The bar counts agent steps."""
-    if s.protocol == "train":  # episodes seeded (s.seed, i): goals and starts drawn by the env
-        trajs = [None] * s.episodes
-    else:
-        trajs = env.rrc_trajectories(task, s.episodes, s.seed, s.goal_duration)
+    """s.episodes seeded episodes of a policy spec, in parallel: episode dicts in order, with trajectories."""
+    trajs = ([None] * s.episodes if s.protocol == "train"  # train: episodes seeded (s.seed, i)
+             else env.rrc_trajectories(task, s.episodes, s.seed, s.goal_duration))
     jobs = [(i, spec, task, s, traj, render_steps if i == 0 else 0) for i, traj in enumerate(trajs)]
     workers = max(1, min(s.workers or len(os.sched_getaffinity(0)), len(jobs)))  # 0: the cores we may use
     bar = progress_bar(len(jobs) * s.agent_steps, desc, "step", file=sys.stderr, disable=not progress)
@@ -375,10 +372,8 @@ def cmd_evaluate(args):
         raise UsageError("--episodes and --agent-steps must be at least 1, --video-seconds above 0.")
     if args.video and Path(args.video).suffix.lower() not in env.VIDEO_SUFFIXES:
         raise UsageError(f"--video {args.video}: use a file name ending in {', '.join(env.VIDEO_SUFFIXES)}.")
-    if args.ckpt is not None:
-        task, spec = checkpoint_spec(args.ckpt, s.task, goal_only=args.position_goal_only)
-    else:
-        task, spec = s.task or "position", (args.policy,)
+    task, spec = (checkpoint_spec(args.ckpt, s.task, goal_only=args.position_goal_only)
+                  if args.ckpt is not None else (s.task or "position", (args.policy,)))
     if s.protocol == "train":
         return evaluate_train_protocol(spec, task, s, args)
     steps = min(s.agent_steps, max(1, round(args.video_seconds * env.VIDEO_FPS)) * env.VIDEO_EVERY)
@@ -737,8 +732,10 @@ def _plot(panels, path, xlabel):
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
     for ax, (title, ylabel, curves) in zip(axes.flat, panels):
-        for label, (x, y, n) in curves.items():
-            ax.plot(x, y, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
+        for label, (x, y, n, *smooth) in curves.items():  # smooth: a trend line, drawn over faded raw data
+            line, = ax.plot(x, smooth[0] if smooth else y, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
+            if smooth:
+                ax.plot(x, y, color=line.get_color(), alpha=0.25, lw=0.8)
         ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
         if curves:
             ax.legend(fontsize=7)
@@ -750,7 +747,8 @@ def _plot(panels, path, xlabel):
 
 def figure(t: Tables, which, out_dir="figures"):
     """Figure 2 (success vs env steps, six variants), 'dr' (DR vs no DR), 'kt' (three Pro panels).
-    Each curve is the mean over the seeds present, cut to the shortest run."""
+    Each curve is the mean over the seeds present, cut to the shortest run; 2 and dr as Figure 2's
+    caption: x in env steps per agent (1 day: about 1.7 M), raw data faded under a trend line."""
     if which not in FIGURES:
         raise UsageError(f"--figure {which}: choose {', '.join(FIGURES)}.")
     name, headline, outcome, panel_specs, presets, seeds = FIGURES[which]
@@ -765,15 +763,17 @@ def figure(t: Tables, which, out_dir="figures"):
         for label, paths in ((label, paths) for label, paths in runs.items() if paths):
             n = min(len(_column(progress[p], "env_steps", p)) for p in paths)
             y = np.mean([_column(progress[p], column, p)[:n] for p in paths], axis=0)
-            curves[label] = (progress[paths[0]]["env_steps"][:n], y, len(paths))
+            x = progress[paths[0]]["env_steps"][:n]
+            curves[label] = (x, y, len(paths)) if which == "kt" else \
+                (x / run_agents(paths[0].parent), y, len(paths), trend(x, y))
         panels.append((title, ylabel, curves))
         lines += [f" {title}:"] if len(panel_specs) > 1 else []
-        lines += [f"  {label:<48} final {fmt.format(y[-1])} at {x[-1]:,.0f}"
-                  for label, (x, y, _) in curves.items()]
+        lines += [f"  {label:<48} final {fmt.format(c[1][-1])} at {c[0][-1]:,.0f}"
+                  + (f" per agent (trend {c[3][-1]:.3f})" if c[3:] else "") for label, c in curves.items()]
     if which == "kt":
         lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items() if paths})
     path = Path(out_dir) / f"{name}{'-quick' if t.quick else ''}.png"
-    _plot(panels, path, "environment steps")
+    _plot(panels, path, "environment steps" + ("" if which == "kt" else " per agent"))
     return t.footer(lines + [f"wrote {path}"])
 
 

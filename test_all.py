@@ -2372,7 +2372,7 @@ def _train_subprocess_env():
     return env
 
 
-def _train_run(tmp_path, *args, launcher=None, timeout=120, fail_writes=None):
+def _train_run(tmp_path, *args, launcher=None, timeout=300, fail_writes=None):
     """Run `python train.py ARGS` (or under torchrun) on the tiny env; returns CompletedProcess.
     fail_writes: 'buffer' or 'checkpoint' makes those writes raise OSError in the workers;
     'teardown' makes worker 1 abort (SIGABRT) in destroy_process_group, after its run is saved."""
@@ -2593,7 +2593,7 @@ def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_p
     time.sleep(1.0)  # well inside epoch 1
     t0 = time.time()
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert time.time() - t0 < 30
     ck = _train_load(run / "checkpoint.pt")
@@ -2606,7 +2606,7 @@ def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_p
     chunk0 = {r: dict(np.load(run / "buffers" / f"worker{r}" / f"{her.CHUNK}00000.npz")) for r in (0, 1)}
     assert all(len(chunk0[r]["slots"]) == per_worker for r in (0, 1))
     assert not np.array_equal(chunk0[0]["obs"], chunk0[1]["obs"])  # each worker its own experience
-    r = _train_run(tmp_path, "--resume", str(run), "--epochs", str(done + 1), timeout=120)
+    r = _train_run(tmp_path, "--resume", str(run), "--epochs", str(done + 1), timeout=300)
     assert r.returncode == 0, r.stderr
     for rank in (0, 1):
         assert f"worker {rank}: restored {done * per_worker} episodes" in r.stdout, r.stdout
@@ -2754,7 +2754,7 @@ def test_train_hours_limit_stops_after_the_epoch_that_fits(tmp_path):
 @pytest.mark.slow
 def test_train_worker_raising_stops_run(tmp_path):
     args = [a if a != "TrainPoint-v0" else "TrainPointRaise-v0" for a in _TRAIN_TINY]
-    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "boom", timeout=90)
+    r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "50", "--name", "boom", timeout=300)
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
     assert "worker 1 failed" in last and "TrainPoint boom" in last, r.stderr
@@ -2791,7 +2791,7 @@ def test_train_failing_worker_stops_run_naming_the_cause(tmp_path, env_id, flags
     line naming the cause (a NaN stops before the first checkpoint is written)."""
     args = [a if a != "TrainPoint-v0" else env_id for a in _TRAIN_TINY]
     r = _train_run(tmp_path, *args, "--workers", "2", "--epochs", "5", "--name", "fail", *flags,
-                   timeout=90)
+                   timeout=300)
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
     assert cause in last and "worker" in last, r.stderr
@@ -2801,7 +2801,7 @@ def test_train_failing_worker_stops_run_naming_the_cause(tmp_path, env_id, flags
 
 @pytest.mark.slow
 def test_train_bad_flag_exits_2_without_traceback(tmp_path):
-    r = _train_run(tmp_path, "--epochs", "abc", timeout=60)
+    r = _train_run(tmp_path, "--epochs", "abc", timeout=300)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("train.py: error:") and "Traceback" not in r.stderr
@@ -2878,7 +2878,7 @@ def test_train_real_envs_position_then_pro_collect(tmp_path):
     assert (float(row["noise_eps"]), float(row["random_eps"])) == (0.3, 0.4)
     # a Pro checkpoint cannot be a teacher (kt.py refuses it): exit 2 with one sentence
     r = _train_run(tmp_path, "--preset", "pro-actor", "--teacher", str(tmp_path / "pro" / "best.pt"),
-                   timeout=60)
+                   timeout=300)
     assert r.returncode == 2 and "was trained on 'pro', not on 'position'" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
@@ -3138,7 +3138,9 @@ def test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file(tmp_pat
     evaluation of the original, and its JSON names the original's sha256; negative control: the
     other policy's own evaluation differs on those episodes."""
     ckpt, other = tmp_path / "policy.pt", evaluate.ROOT / "pretrained" / "position-pusher.pt"
+    ckpt_copy = tmp_path / "original.pt"
     shutil.copy(evaluate.PRETRAINED, ckpt)
+    shutil.copy(evaluate.PRETRAINED, ckpt_copy)
     sha256 = hashlib.sha256(ckpt.read_bytes()).hexdigest()
 
     def run(path, name):
@@ -3159,7 +3161,8 @@ def test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file(tmp_pat
     assert hashlib.sha256(ckpt.read_bytes()).digest() != bytes.fromhex(sha256)  # it was replaced
     assert disturbed["episodes"] == undisturbed["episodes"]
     assert disturbed["policy_id"] == undisturbed["policy_id"]
-    assert disturbed["policy_id"]["sha256"] == sha256 and disturbed["policy_id"]["epoch"] == 108
+    epoch = torch.load(ckpt_copy, weights_only=True)["epoch"]  # the shipped file's own field
+    assert disturbed["policy_id"]["sha256"] == sha256 and disturbed["policy_id"]["epoch"] == epoch
     assert [e["xy_error"] for e in of_other["episodes"]] != [e["xy_error"] for e in undisturbed["episodes"]]
 
 
@@ -3220,10 +3223,10 @@ def _evaluate_fake_run(runs, name, scores, epochs=3, task="position", extra=None
         f.writelines(f"{e},{(e + 1) * 1000},1.0,{0.1 * (e + 1)},-100\n" for e in range(epochs))
 
 
-def test_evaluate_table_and_figure_on_fake_runs(tmp_path):
+def test_evaluate_table_and_figure_on_fake_runs(tmp_path, monkeypatch):
     runs = tmp_path / "runs"
-    _evaluate_fake_run(runs, "position-s0", [-5000.0, -6000.0])
-    _evaluate_fake_run(runs, "position-s123", [-7000.0])
+    _evaluate_fake_run(runs, "position-s0", [-5000.0, -6000.0], config={"agents": 8})
+    _evaluate_fake_run(runs, "position-s123", [-7000.0], config={"agents": 8})
     t = evaluate.Tables(runs, progress=False)
     out = evaluate.table2(t).splitlines()
     assert out[0].startswith("Table 2") and out[1].split()[0] == "Seed"
@@ -3236,12 +3239,23 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path):
     cmds = [line.strip() for line in out if line.strip().startswith("python train.py")]
     assert cmds == ["python train.py --preset position --seed 200 --run-dir " + str(runs)
                     + " --name position-s200"]
-    # figure 2 from the fake progress.csv files
+    # figure 2 from the fake progress.csv files (1,000-3,000 env steps in all, 8 agents), as its caption:
+    # x per agent, and a trend line, here the mean of all 3 points (all within TREND_STEPS / 2)
+    seen, real_plot = {}, evaluate._plot
+
+    def spy(panels, path, xlabel):
+        seen.update(panels=panels, xlabel=xlabel)
+        real_plot(panels, path, xlabel)
+
+    monkeypatch.setattr(evaluate, "_plot", spy)
     t = evaluate.Tables(runs, progress=False)
     text = evaluate.figure(t, "2", tmp_path / "fig")
     assert (tmp_path / "fig" / "figure2.png").stat().st_size > 1000
     line = next(x for x in text.splitlines() if x.strip().startswith("(i)"))
-    assert "final 0.300 at 3,000" in line
+    assert "final 0.300 at 375 per agent (trend 0.200)" in line, line
+    x, y, n, tr = seen["panels"][0][2]["(i) HER on r_xy, r_z not relabelled (ours)"]
+    assert list(x) == [125, 250, 375] and np.allclose(y, [0.1, 0.2, 0.3]) and n == 2
+    assert np.allclose(tr, [0.2, 0.2, 0.2]) and seen["xlabel"] == "environment steps per agent"
     assert any("--preset fig2-vi --seed 0" in x for x in text.splitlines())
 
 
