@@ -1,9 +1,10 @@
 """The test suite: every part of the project checked against independent oracles.
 
 Oracles: the official trifinger_simulation functions and platform, the paper's equations
-written out here, hand-computed cases. Run: python -m pytest -q test_all.py (every test, as the
-README's test command does); add -m "not slow" to skip the tests marked `slow`, those that start
-subprocesses, torchrun, multiprocessing workers or learning runs.
+written out here, hand-computed cases. Run: python -m pytest -q -n 2 test_all.py (every test in two
+processes, pytest-xdist, as the README's test command does; without -n 2 they run one at a time); add
+-m "not slow" to skip the tests marked `slow`, those that start subprocesses, torchrun,
+multiprocessing workers or learning runs.
 
 Sections follow the README: env.py, her.py, ddpg.py, kt.py, train.py, evaluate.py, then the README
 itself. Tests are named test_<module>_<behaviour>.
