@@ -720,19 +720,20 @@ def _column(cols, name, path):
     return cols[name]
 
 
-def _plot(panels, path, xlabel):
-    """Panels (title, y label, {label: (x, y, n seeds)}) side by side, at most three per row, to PNG."""
+def _plot(panels, path, per_row=3):
+    """Panels (title, x label, y label, {label: (x, y, n seeds[, trend line])}), `per_row` side by side,
+    to PNG; a curve with a trend line draws it solid over its raw data faded (Figure 2's caption)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    cols = min(3, len(panels))
+    cols = min(per_row, len(panels))
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
-    for ax, (title, ylabel, curves) in zip(axes.flat, panels):
-        for label, (x, y, n, *smooth) in curves.items():  # smooth: a trend line, drawn over faded raw data
+    for ax, (title, xlabel, ylabel, curves) in zip(axes.flat, panels):
+        for label, (x, y, n, *smooth) in curves.items():
             line, = ax.plot(x, smooth[0] if smooth else y, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
             if smooth:
                 ax.plot(x, y, color=line.get_color(), alpha=0.25, lw=0.8)
@@ -752,28 +753,30 @@ def figure(t: Tables, which, out_dir="figures"):
     if which not in FIGURES:
         raise UsageError(f"--figure {which}: choose {', '.join(FIGURES)}.")
     name, headline, outcome, panel_specs, presets, seeds = FIGURES[which]
-    if which == "kt":
+    kt = which == "kt"  # Figure 2 and dr: x per agent and trend lines; kt: x in all, raw curves, verdicts
+    if kt:
         t.teacher()  # the KT runs need the teacher (listed or trained first)
     runs = {label: [p for p in (t.need(preset, seed, "progress.csv") for seed in seeds) if p is not None]
             for label, preset in presets.items()}
     progress = {p: read_progress(p) for paths in runs.values() for p in paths}
     lines, panels = [headline, "Paper: " + outcome, "Ours:"], []
+    xlabel = "environment steps" + ("" if kt else " per agent")
     for title, ylabel, column, fmt in panel_specs:
         curves = {}
         for label, paths in ((label, paths) for label, paths in runs.items() if paths):
             n = min(len(_column(progress[p], "env_steps", p)) for p in paths)
             y = np.mean([_column(progress[p], column, p)[:n] for p in paths], axis=0)
             x = progress[paths[0]]["env_steps"][:n]
-            curves[label] = (x, y, len(paths)) if which == "kt" else \
+            curves[label] = (x, y, len(paths)) if kt else \
                 (x / run_agents(paths[0].parent), y, len(paths), trend(x, y))
-        panels.append((title, ylabel, curves))
+        panels.append((title, xlabel, ylabel, curves))
         lines += [f" {title}:"] if len(panel_specs) > 1 else []
         lines += [f"  {label:<48} final {fmt.format(c[1][-1])} at {c[0][-1]:,.0f}"
                   + (f" per agent (trend {c[3][-1]:.3f})" if c[3:] else "") for label, c in curves.items()]
-    if which == "kt":
+    if kt:
         lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items() if paths})
     path = Path(out_dir) / f"{name}{'-quick' if t.quick else ''}.png"
-    _plot(panels, path, "environment steps" + ("" if which == "kt" else " per agent"))
+    _plot(panels, path)
     return t.footer(lines + [f"wrote {path}"])
 
 
@@ -852,11 +855,11 @@ def learning_curve(run, out=None):
                          "(e.g. runs/position-s123).")
     cols = read_progress(path)
     x = _column(cols, "env_steps", path)
-    panels = [(f"{c} vs experience", c, {Path(run).name: (x, cols[c], 1)})
+    panels = [(f"{c} vs experience", "environment steps (all workers)", c, {Path(run).name: (x, cols[c], 1)})
               for c in ("success_rate", "xy_success", "test_score", "xy_error", "pos_error", "ori_error")
               if c in cols and np.isfinite(cols[c]).any()]
     out = Path(out) if out else Path(run) / "learning_curve.png"
-    _plot(panels, out, "environment steps (all workers)")
+    _plot(panels, out)
     return f"wrote {out} ({len(x)} epochs, {x[-1]:,.0f} env steps)"
 
 
@@ -880,11 +883,6 @@ def trend(x, y, window=TREND_STEPS):
 def compare_curves(runs, out):
     """Several runs' Figure 2 measures side by side: per column of COMPARE_COLUMNS a row of two
     panels, x = env steps in all and x = env steps per agent; raw data faded, trend line solid."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     data = {}
     for run in runs:
         path = Path(run) / "progress.csv"
@@ -893,23 +891,18 @@ def compare_curves(runs, out):
                              "train.py (e.g. runs/position-s123).")
         data[Path(run).name] = (read_progress(path), run_agents(run))
     columns = [c for c in COMPARE_COLUMNS if all(c in cols for cols, _ in data.values())]
-    fig, axes = plt.subplots(len(columns), 2, figsize=(12, 3.6 * len(columns)), squeeze=False)
-    lines = []
-    for row, column in zip(axes, columns):
+    panels, lines = [], []
+    for column in columns:
+        both = ({}, {})  # the curves of its two panels: x in all, x per agent
         for name, (cols, agents) in data.items():
             x, y = cols["env_steps"], cols[column]
-            for ax, scale in zip(row, (1, agents)):
-                line, = ax.plot(x / scale, trend(x, y), label=f"{name} ({agents} agents)")
-                ax.plot(x / scale, y, color=line.get_color(), alpha=0.25, lw=0.8)
+            for curves, scale in zip(both, (1, agents)):
+                curves[f"{name}, {agents} agents"] = (x / scale, y, 1, trend(x, y))
             lines.append(f"{name}: {column} trend {trend(x, y)[-1]:.3f} at {x[-1]:,.0f} env steps "
                          f"({x[-1] / agents:,.0f} per agent)")
-        for ax, what in zip(row, ("in all", "per agent")):
-            ax.set(title=f"{column} vs env steps {what}", xlabel=f"environment steps {what}", ylabel=column)
-            ax.legend(fontsize=7)
-    fig.tight_layout()
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
+        panels += [(f"{column} vs env steps {what}", f"environment steps {what}", column, curves)
+                   for what, curves in zip(("in all", "per agent"), both)]
+    _plot(panels, out, per_row=2)
     return "\n".join(lines + [f"wrote {out}"])
 
 

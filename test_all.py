@@ -3244,9 +3244,9 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path, monkeypatch):
     # x per agent, and a trend line, here the mean of all 3 points (all within TREND_STEPS / 2)
     seen, real_plot = {}, evaluate._plot
 
-    def spy(panels, path, xlabel):
-        seen.update(panels=panels, xlabel=xlabel)
-        real_plot(panels, path, xlabel)
+    def spy(panels, path, per_row=3):
+        seen.update(panels=panels)
+        real_plot(panels, path, per_row)
 
     monkeypatch.setattr(evaluate, "_plot", spy)
     t = evaluate.Tables(runs, progress=False)
@@ -3254,9 +3254,9 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path, monkeypatch):
     assert (tmp_path / "fig" / "figure2.png").stat().st_size > 1000
     line = next(x for x in text.splitlines() if x.strip().startswith("(i)"))
     assert "final 0.300 at 375 per agent (trend 0.200)" in line, line
-    x, y, n, tr = seen["panels"][0][2]["(i) HER on r_xy, r_z not relabelled (ours)"]
+    x, y, n, tr = seen["panels"][0][3]["(i) HER on r_xy, r_z not relabelled (ours)"]
     assert list(x) == [125, 250, 375] and np.allclose(y, [0.1, 0.2, 0.3]) and n == 2
-    assert np.allclose(tr, [0.2, 0.2, 0.2]) and seen["xlabel"] == "environment steps per agent"
+    assert np.allclose(tr, [0.2, 0.2, 0.2]) and seen["panels"][0][1] == "environment steps per agent"
     assert any("--preset fig2-vi --seed 0" in x for x in text.splitlines())
 
 
@@ -3419,14 +3419,14 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
     seen = {}
     real_plot = evaluate._plot
 
-    def spy(panels, path, xlabel):
+    def spy(panels, path, per_row=3):
         seen["panels"] = panels
-        real_plot(panels, path, xlabel)
+        real_plot(panels, path, per_row)
 
     monkeypatch.setattr(evaluate, "_plot", spy)
     msg = evaluate.learning_curve(run)
-    assert [p[1] for p in seen["panels"]] == ["success_rate", "xy_success", "test_score"]
-    x, y, _ = seen["panels"][1][2]["position-s0"]
+    assert [p[2] for p in seen["panels"]] == ["success_rate", "xy_success", "test_score"]
+    x, y, _ = seen["panels"][1][3]["position-s0"]
     assert list(x) == [1000, 2000, 3000] and np.isnan(y[:2]).all() and y[2] == 0.4
     assert (run / "learning_curve.png").stat().st_size > 1000
     assert "3 epochs" in msg and "3,000 env steps" in msg
@@ -3434,7 +3434,7 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
         evaluate.learning_curve(tmp_path / "missing")
 
 
-def test_evaluate_compare_curves_two_runs_per_agent_and_trend(tmp_path):
+def test_evaluate_compare_curves_two_runs_per_agent_and_trend(tmp_path, monkeypatch):
     """--curve RUN1 RUN2: both runs' Figure 2 measures, x in all and per agent (--agents, or the
     workers of a run made before it); the trend line is the mean of the raw points within
     +-TREND_STEPS / 2 env steps (hand-computed), blank cells skipped."""
@@ -3453,9 +3453,21 @@ def test_evaluate_compare_curves_two_runs_per_agent_and_trend(tmp_path):
                                [0.1, 0.1, 0.4, 1.0])  # x=0 and w/4 average each other; w, 2w alone
     air = evaluate.trend(cols["env_steps"], cols["airborne_last"])
     assert np.isnan(air[:2]).all() and list(air[2:]) == [0.1, 0.0]
-    out = tmp_path / "fig" / "cmp.png"
+    out, seen, real_plot = tmp_path / "fig" / "cmp.png", {}, evaluate._plot
+
+    def spy(panels, path, per_row=3):
+        seen.update(panels=panels, per_row=per_row)
+        real_plot(panels, path, per_row)
+
+    monkeypatch.setattr(evaluate, "_plot", spy)
     msg = evaluate.compare_curves([tmp_path / "old", tmp_path / "new"], out)
-    assert out.stat().st_size > 1000
+    assert out.stat().st_size > 1000 and seen["per_row"] == 2  # a row per measure: in all | per agent
+    in_all, per_agent = seen["panels"][:2]
+    assert in_all[:3] == ("success_rate vs env steps in all", "environment steps in all", "success_rate")
+    assert per_agent[1] == "environment steps per agent" and len(seen["panels"]) == 2 * 4
+    x, y, _, tr = per_agent[3]["new, 8 agents"]
+    assert list(x) == [0, w / 8] and list(y) == [0.1, 0.3] and list(tr) == [0.1, 0.3]
+    assert list(in_all[3]["old, 2 agents"][0]) == [0, w / 4, w, 2 * w]
     assert f"new: success_rate trend 0.300 at {w:,} env steps ({w // 8:,} per agent)" in msg, msg
     assert f"old: success_rate trend 1.000 at {2 * w:,} env steps ({w:,} per agent)" in msg, msg
     assert evaluate.main(["--curve", str(tmp_path / "old"), str(tmp_path / "missing"),
