@@ -896,9 +896,10 @@ def compare_curves(runs, out):
         both = ({}, {})  # the curves of its two panels: x in all, x per agent
         for name, (cols, agents) in data.items():
             x, y = cols["env_steps"], cols[column]
+            smooth = trend(x, y)
             for curves, scale in zip(both, (1, agents)):
-                curves[f"{name}, {agents} agents"] = (x / scale, y, 1, trend(x, y))
-            lines.append(f"{name}: {column} trend {trend(x, y)[-1]:.3f} at {x[-1]:,.0f} env steps "
+                curves[f"{name}, {agents} agents"] = (x / scale, y, 1, smooth)
+            lines.append(f"{name}: {column} trend {smooth[-1]:.3f} at {x[-1]:,.0f} env steps "
                          f"({x[-1] / agents:,.0f} per agent)")
         panels += [(f"{column} vs env steps {what}", f"environment steps {what}", column, curves)
                    for what, curves in zip(("in all", "per agent"), both)]

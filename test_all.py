@@ -3224,6 +3224,18 @@ def _evaluate_fake_run(runs, name, scores, epochs=3, task="position", extra=None
         f.writelines(f"{e},{(e + 1) * 1000},1.0,{0.1 * (e + 1)},-100\n" for e in range(epochs))
 
 
+def _spy_on_plot(monkeypatch):
+    """Record what evaluate._plot is handed ({'panels', 'per_row'}) while it still draws the PNG."""
+    seen, real_plot = {}, evaluate._plot
+
+    def spy(panels, path, per_row=3):
+        seen.update(panels=panels, per_row=per_row)
+        real_plot(panels, path, per_row)
+
+    monkeypatch.setattr(evaluate, "_plot", spy)
+    return seen
+
+
 def test_evaluate_table_and_figure_on_fake_runs(tmp_path, monkeypatch):
     runs = tmp_path / "runs"
     _evaluate_fake_run(runs, "position-s0", [-5000.0, -6000.0], config={"agents": 8})
@@ -3242,13 +3254,7 @@ def test_evaluate_table_and_figure_on_fake_runs(tmp_path, monkeypatch):
                     + " --name position-s200"]
     # figure 2 from the fake progress.csv files (1,000-3,000 env steps in all, 8 agents), as its caption:
     # x per agent, and a trend line, here the mean of all 3 points (all within TREND_STEPS / 2)
-    seen, real_plot = {}, evaluate._plot
-
-    def spy(panels, path, per_row=3):
-        seen.update(panels=panels)
-        real_plot(panels, path, per_row)
-
-    monkeypatch.setattr(evaluate, "_plot", spy)
+    seen = _spy_on_plot(monkeypatch)
     t = evaluate.Tables(runs, progress=False)
     text = evaluate.figure(t, "2", tmp_path / "fig")
     assert (tmp_path / "fig" / "figure2.png").stat().st_size > 1000
@@ -3416,14 +3422,7 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
     (run / "progress.csv").write_text("epoch,env_steps,wall_time,success_rate,test_score,xy_success,"
                                       "ori_error\n"
                                       "0,1000,1.0,0.0,-100,,\n1,2000,2.0,0.0,-90,,\n2,3000,3.0,0.1,-80,0.4,\n")
-    seen = {}
-    real_plot = evaluate._plot
-
-    def spy(panels, path, per_row=3):
-        seen["panels"] = panels
-        real_plot(panels, path, per_row)
-
-    monkeypatch.setattr(evaluate, "_plot", spy)
+    seen = _spy_on_plot(monkeypatch)
     msg = evaluate.learning_curve(run)
     assert [p[2] for p in seen["panels"]] == ["success_rate", "xy_success", "test_score"]
     x, y, _ = seen["panels"][1][3]["position-s0"]
@@ -3453,13 +3452,7 @@ def test_evaluate_compare_curves_two_runs_per_agent_and_trend(tmp_path, monkeypa
                                [0.1, 0.1, 0.4, 1.0])  # x=0 and w/4 average each other; w, 2w alone
     air = evaluate.trend(cols["env_steps"], cols["airborne_last"])
     assert np.isnan(air[:2]).all() and list(air[2:]) == [0.1, 0.0]
-    out, seen, real_plot = tmp_path / "fig" / "cmp.png", {}, evaluate._plot
-
-    def spy(panels, path, per_row=3):
-        seen.update(panels=panels, per_row=per_row)
-        real_plot(panels, path, per_row)
-
-    monkeypatch.setattr(evaluate, "_plot", spy)
+    out, seen = tmp_path / "fig" / "cmp.png", _spy_on_plot(monkeypatch)
     msg = evaluate.compare_curves([tmp_path / "old", tmp_path / "new"], out)
     assert out.stat().st_size > 1000 and seen["per_row"] == 2  # a row per measure: in all | per agent
     in_all, per_agent = seen["panels"][:2]
