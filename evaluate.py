@@ -756,14 +756,15 @@ def figure(t: Tables, which, out_dir="figures"):
     kt = which == "kt"  # Figure 2 and dr: x per agent and trend lines; kt: x in all, raw curves, verdicts
     if kt:
         t.teacher()  # the KT runs need the teacher (listed or trained first)
-    runs = {label: [p for p in (t.need(preset, seed, "progress.csv") for seed in seeds) if p is not None]
-            for label, preset in presets.items()}
+    found = {label: [p for p in (t.need(preset, seed, "progress.csv") for seed in seeds) if p is not None]
+             for label, preset in presets.items()}
+    runs = {label: paths for label, paths in found.items() if paths}  # a variant with no run is not drawn
     progress = {p: read_progress(p) for paths in runs.values() for p in paths}
     lines, panels = [headline, "Paper: " + outcome, "Ours:"], []
     xlabel = "environment steps" + ("" if kt else " per agent")
     for title, ylabel, column, fmt in panel_specs:
         curves = {}
-        for label, paths in ((label, paths) for label, paths in runs.items() if paths):
+        for label, paths in runs.items():
             n = min(len(_column(progress[p], "env_steps", p)) for p in paths)
             y = np.mean([_column(progress[p], column, p)[:n] for p in paths], axis=0)
             x = progress[paths[0]]["env_steps"][:n]
@@ -774,7 +775,7 @@ def figure(t: Tables, which, out_dir="figures"):
         lines += [f"  {label:<48} final {fmt.format(c[1][-1])} at {c[0][-1]:,.0f}"
                   + (f" per agent (trend {c[3][-1]:.3f})" if c[3:] else "") for label, c in curves.items()]
     if kt:
-        lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items() if paths})
+        lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items()})
     path = Path(out_dir) / f"{name}{'-quick' if t.quick else ''}.png"
     _plot(panels, path)
     return t.footer(lines + [f"wrote {path}"])
