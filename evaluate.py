@@ -271,11 +271,12 @@ def _episode_job(i, spec, task, s, trajectory, render_steps, on_steps=_count_ste
                        physics=s.physics, render_steps=render_steps, on_steps=on_steps)
 
 
-def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="steps"):
-    """s.episodes seeded episodes of a policy spec, in parallel: episode dicts in order, with trajectories."""
+def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="steps", render_episode=0):
+    """s.episodes seeded episodes of a policy spec, in parallel: episode dicts in order, with trajectories
+    (episode render_episode, counted from 0, renders its first render_steps actions)."""
     trajs = ([None] * s.episodes if s.protocol == "train"  # train: episodes seeded (s.seed, i)
              else env.rrc_trajectories(task, s.episodes, s.seed, s.goal_duration))
-    jobs = [(i, spec, task, s, traj, render_steps if i == 0 else 0) for i, traj in enumerate(trajs)]
+    jobs = [(i, spec, task, s, traj, render_steps * (i == render_episode)) for i, traj in enumerate(trajs)]
     workers = max(1, min(s.workers or len(os.sched_getaffinity(0)), len(jobs)))  # 0: the cores we may use
     bar = progress_bar(len(jobs) * s.agent_steps, desc, "step", file=sys.stderr, disable=not progress)
     if workers == 1:
@@ -363,7 +364,7 @@ def cmd_evaluate(args):
         print("No checkpoint given: " + (f"evaluating the shipped policy {rel(PRETRAINED)}" if shipped else
               "no shipped policy yet (train one with `python train.py`), so the zero-torque baseline") +
               f" on {s.episodes} trajector{'y' if s.episodes == 1 else 'ies'} of seed {s.seed}, a video of "
-              f"the first in {args.video}.")
+              f"episode {args.video_episode} in {args.video}.")
     if args.quick:
         s.episodes, s.agent_steps = min(s.episodes, QUICK_EPISODES), min(s.agent_steps, QUICK_AGENT_STEPS)
     if args.ckpt is not None and args.policy is not None:
@@ -372,12 +373,15 @@ def cmd_evaluate(args):
         raise UsageError("--episodes and --agent-steps must be at least 1, --video-seconds above 0.")
     if args.video and Path(args.video).suffix.lower() not in env.VIDEO_SUFFIXES:
         raise UsageError(f"--video {args.video}: use a file name ending in {', '.join(env.VIDEO_SUFFIXES)}.")
+    if not 1 <= args.video_episode <= s.episodes:
+        raise UsageError(f"--video-episode {args.video_episode}: give 1 to --episodes ({s.episodes}).")
     task, spec = (checkpoint_spec(args.ckpt, s.task, goal_only=args.position_goal_only)
                   if args.ckpt is not None else (s.task or "position", (args.policy,)))
     if s.protocol == "train":
         return evaluate_train_protocol(spec, task, s, args)
     steps = min(s.agent_steps, max(1, round(args.video_seconds * env.VIDEO_FPS)) * env.VIDEO_EVERY)
-    results = evaluate(spec, task, s, render_steps=steps if args.video else 0)
+    k = args.video_episode
+    results = evaluate(spec, task, s, render_steps=steps if args.video else 0, render_episode=k - 1)
     print_evaluation(results, task, spec, s, quick=args.quick)
     if args.json:  # everything needed to replay: each episode's goal trajectory (t, goal), score, deviations
         write_json(args.json, {
@@ -387,7 +391,7 @@ def cmd_evaluate(args):
             "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
             "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}})
     if args.video:
-        print(f"wrote {args.video} ({env.save_video(results[0]['frames'], args.video)} of episode 1)")
+        print(f"wrote {args.video} ({env.save_video(results[k - 1]['frames'], args.video)} of episode {k})")
 
 
 def write_json(path, doc):
@@ -983,8 +987,9 @@ def parse_args(argv=None):
                                                                   "choices": CHOICES.get(f.name)}
         add("--" + f.name.replace("_", "-"), default=f.default, help=f.metadata["help"], **kind)
     add("--json", help="write every episode (goal trajectory, score, deviations) to this file")
-    add("--video", help="record episode 1 (env.render) to FILE.gif / .mp4, or FILE.png: 4 frames to its end")
-    add("--video-seconds", type=float, default=10, help="seconds of episode 1 to record (10; 120: all)")
+    add("--video", help="record an episode (env.render) to FILE.gif / .mp4, or FILE.png: 4 frames to its end")
+    add("--video-seconds", type=float, default=10, help="seconds of that episode to record (10; 120: all)")
+    add("--video-episode", type=int, default=1, help="which episode --video records, from 1 (default 1)")
     add("--position-goal-only", action="store_true",
         help="allow a position policy on --task pro, fed the goal's xyz only (Table 4 TEACHER)")
     add("--table", choices=tuple(TABLES), help="print a paper table beside ours")

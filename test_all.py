@@ -203,6 +203,8 @@ evaluate.py
     -> test_evaluate_bad_checkpoint_exits_2_with_one_sentence
   python evaluate.py with no argument evaluates the shipped policy and writes a video
     -> test_evaluate_no_argument_default_writes_a_video
+  --video-episode K records episode K of the evaluation, not episode 1
+    -> test_evaluate_video_episode_records_that_episode
   the checkpoint is read once: a file replaced during an evaluation changes nothing; every result
   JSON names its policy (path, sha256, epoch, env steps); --paired names both and checks the starts
     -> test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file,
@@ -3299,6 +3301,25 @@ def test_evaluate_no_argument_default_writes_a_video(tmp_path, capsys):
     assert "1 trajectory" in out[1] and "TRUNCATED" in out[1]
     assert gif.stat().st_size > 1000
     assert evaluate.main(["--policy", "zero", "--video", str(tmp_path / "clip.avi")]) == 2
+
+
+def test_evaluate_video_episode_records_that_episode(tmp_path, capsys):
+    """--video-episode K renders episode K (its own trajectory and seed), not episode 1."""
+    s = evaluate.EvalSettings(episodes=2, agent_steps=6, workers=1)
+    results = evaluate.evaluate(("zero",), "position", s, render_steps=6, progress=False, render_episode=1)
+    assert "frames" not in results[0] and len(results[1]["frames"]) > 0
+    trajs = env.rrc_trajectories("position", 2, s.seed, None)
+    alone = [evaluate._episode_job(i, ("zero",), "position", s, trajs[i], 6, on_steps=lambda k: None)
+             for i in (0, 1)]
+    assert all(np.array_equal(a, b) for a, b in zip(results[1]["frames"], alone[1]["frames"]))
+    assert not np.array_equal(alone[0]["frames"][-1], alone[1]["frames"][-1])  # other goal on screen
+    gif = tmp_path / "two.gif"
+    argv = ["--policy", "zero", "--episodes", "2", "--agent-steps", "6", "--workers", "1",
+            "--video", str(gif)]
+    assert evaluate.main(argv + ["--video-episode", "2"]) == 0
+    assert "of episode 2)" in capsys.readouterr().out and gif.stat().st_size > 1000
+    assert evaluate.main(argv + ["--video-episode", "3"]) == 2
+    assert "--video-episode 3: give 1 to --episodes (2)." in capsys.readouterr().err
 
 
 def test_evaluate_table4_on_fake_runs(tmp_path):
