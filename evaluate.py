@@ -276,7 +276,8 @@ def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="s
     (episode render_episode, counted from 0, renders its first render_steps actions)."""
     trajs = ([None] * s.episodes if s.protocol == "train"  # train: episodes seeded (s.seed, i)
              else env.rrc_trajectories(task, s.episodes, s.seed, s.goal_duration))
-    jobs = [(i, spec, task, s, traj, render_steps * (i == render_episode)) for i, traj in enumerate(trajs)]
+    jobs = [(i, spec, task, s, traj, render_steps if i == render_episode else 0)
+            for i, traj in enumerate(trajs)]
     workers = max(1, min(s.workers or len(os.sched_getaffinity(0)), len(jobs)))  # 0: the cores we may use
     bar = progress_bar(len(jobs) * s.agent_steps, desc, "step", file=sys.stderr, disable=not progress)
     if workers == 1:
@@ -380,8 +381,8 @@ def cmd_evaluate(args):
     if s.protocol == "train":
         return evaluate_train_protocol(spec, task, s, args)
     steps = min(s.agent_steps, max(1, round(args.video_seconds * env.VIDEO_FPS)) * env.VIDEO_EVERY)
-    k = args.video_episode
-    results = evaluate(spec, task, s, render_steps=steps if args.video else 0, render_episode=k - 1)
+    shown = args.video_episode - 1  # the episode --video records, counted from 0
+    results = evaluate(spec, task, s, render_steps=steps if args.video else 0, render_episode=shown)
     print_evaluation(results, task, spec, s, quick=args.quick)
     if args.json:  # everything needed to replay: each episode's goal trajectory (t, goal), score, deviations
         write_json(args.json, {
@@ -391,7 +392,8 @@ def cmd_evaluate(args):
             "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
             "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}})
     if args.video:
-        print(f"wrote {args.video} ({env.save_video(results[k - 1]['frames'], args.video)} of episode {k})")
+        print(f"wrote {args.video} ({env.save_video(results[shown]['frames'], args.video)} of episode "
+              f"{args.video_episode})")
 
 
 def write_json(path, doc):
