@@ -154,8 +154,10 @@ train.py
     -> test_train_two_workers_identical_and_files, test_train_real_envs_position_then_pro_collect
   --resume continues (optimizers, normalizers, epochs); progress.csv gains new columns
     -> test_train_resume_continues, test_train_progress_csv_gains_columns_on_resume
-  SIGTERM stops cleanly at the next cycle; --hours stops after the epoch that fits
+  SIGTERM stops cleanly at the next cycle, and SIGINT even when started with SIGINT ignored
+  (`nohup ... &` from a script); --hours stops after the epoch that fits
     -> test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer,
+       test_train_sigint_stops_cleanly_when_started_with_sigint_ignored,
        test_train_hours_limit_stops_after_the_epoch_that_fits
   a worker that raises, dies, hangs or gets a NaN loss stops the run, named
     -> test_train_worker_raising_stops_run, test_train_failing_worker_stops_run_naming_the_cause
@@ -2619,6 +2621,35 @@ def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_p
         assert n == (done + 1) * per_worker  # the restored episodes plus one new epoch
         for k in her.KEYS:  # epoch 0's episodes are still there, unchanged, after the resume
             np.testing.assert_array_equal(buf.data[k][:per_worker], chunk0[rank][k])
+
+
+@pytest.mark.slow
+def test_train_sigint_stops_cleanly_when_started_with_sigint_ignored(tmp_path):
+    """`nohup python train.py ... &` from a script starts the parent with SIGINT ignored (POSIX: a
+    background job of a shell without job control); `kill -INT` must still stop it cleanly."""
+    run = tmp_path / "bg"
+    def ignore_sigint():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    proc = subprocess.Popen([sys.executable, str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
+                             "--no-tensorboard", *_TRAIN_SLOW, "--workers", "2", "--epochs", "100",
+                             "--name", "bg"], cwd=_TRAIN_ROOT, env=_train_subprocess_env(), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=ignore_sigint)
+    deadline = time.time() + 120
+    while not (run / "progress.csv").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail("SIGINT was ignored: the run went on for 90 s")
+    assert proc.returncode == 0, err
+    done = _train_load(run / "checkpoint.pt")["epoch"]
+    assert out.strip().splitlines()[-1] == (f"stopped by SIGINT: {run / 'checkpoint.pt'} and the replay "
+                                            f"buffers hold epoch {done}; continue with: python "
+                                            f"train.py --resume {run}"), out
 
 
 @pytest.mark.slow

@@ -1073,7 +1073,10 @@ def launch(cfg):
         p.start()
     failure = None
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+    # SIGINT too: a shell without job control starts `train.py ... &` with SIGINT ignored, and
+    # Python then installs no KeyboardInterrupt handler, so `kill -INT` would be lost.
+    stop_signals = (signal.SIGTERM, signal.SIGINT) if main_thread else ()
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in stop_signals}
     try:
         failure = _watch(procs, errors, done)
     except KeyboardInterrupt as e:
@@ -1086,8 +1089,9 @@ def launch(cfg):
             print(stop_message(str(e) or "SIGINT", run_path, last_epoch(run_path)), flush=True)
     finally:
         _stop(procs)
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            if handler is not None:  # None: set outside Python, nothing to restore
+                signal.signal(sig, handler)
     if failure:
         raise RuntimeError(f"{failure}; all workers were stopped. The last checkpoint "
                            f"({run_path / 'checkpoint.pt'}) is loadable; continue with "
