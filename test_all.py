@@ -2627,10 +2627,10 @@ def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_p
 def test_train_sigint_stops_cleanly_when_started_with_sigint_ignored(tmp_path):
     """`nohup python train.py ... &` from a script starts the parent with SIGINT ignored (POSIX: a
     background job of a shell without job control); `kill -INT` must still stop it cleanly."""
-    run = tmp_path / "bg"
     def ignore_sigint():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
+    run = tmp_path / "bg"
     proc = subprocess.Popen([sys.executable, str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
                              "--no-tensorboard", *_TRAIN_SLOW, "--workers", "2", "--epochs", "100",
                              "--name", "bg"], cwd=_TRAIN_ROOT, env=_train_subprocess_env(), text=True,
