@@ -2581,20 +2581,25 @@ _TRAIN_SLOW = [a if a != "TrainPoint-v0" else "TrainPointSlow-v0" for a in _TRAI
 _TRAIN_SLOW[_TRAIN_SLOW.index("--cycles") + 1] = "20"  # 41 episodes of 10 steps x 5 ms: ~2-3 s per epoch
 
 
-def _train_popen(tmp_path, *args):
+def _train_popen(tmp_path, *args, **popen_kw):
     env = _train_subprocess_env()
     return subprocess.Popen([sys.executable, str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
                              "--no-tensorboard", *args], cwd=_TRAIN_ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **popen_kw)
+
+
+def _wait_for_first_epoch(run, timeout=120):
+    """Wait until the run has written progress.csv (epoch 0 done), at most `timeout` seconds."""
+    deadline = time.time() + timeout
+    while not (run / "progress.csv").exists() and time.time() < deadline:
+        time.sleep(0.1)
 
 
 @pytest.mark.slow
 def test_train_sigterm_mid_epoch_stops_cleanly_and_resume_keeps_the_buffer(tmp_path):
     run = tmp_path / "stop"
     proc = _train_popen(tmp_path, *_TRAIN_SLOW, "--workers", "2", "--epochs", "100", "--name", "stop")
-    deadline = time.time() + 120
-    while not (run / "progress.csv").exists() and time.time() < deadline:
-        time.sleep(0.1)
+    _wait_for_first_epoch(run)
     time.sleep(1.0)  # well inside epoch 1
     t0 = time.time()
     proc.send_signal(signal.SIGTERM)
@@ -2631,13 +2636,9 @@ def test_train_sigint_stops_cleanly_when_started_with_sigint_ignored(tmp_path):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     run = tmp_path / "bg"
-    proc = subprocess.Popen([sys.executable, str(_TRAIN_ROOT / "train.py"), "--run-dir", str(tmp_path),
-                             "--no-tensorboard", *_TRAIN_SLOW, "--workers", "2", "--epochs", "100",
-                             "--name", "bg"], cwd=_TRAIN_ROOT, env=_train_subprocess_env(), text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=ignore_sigint)
-    deadline = time.time() + 120
-    while not (run / "progress.csv").exists() and time.time() < deadline:
-        time.sleep(0.1)
+    proc = _train_popen(tmp_path, *_TRAIN_SLOW, "--workers", "2", "--epochs", "100", "--name", "bg",
+                        preexec_fn=ignore_sigint)
+    _wait_for_first_epoch(run)
     proc.send_signal(signal.SIGINT)
     try:
         out, err = proc.communicate(timeout=90)
