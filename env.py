@@ -81,7 +81,6 @@ from dataclasses import dataclass, fields
 
 import gymnasium as gym
 import numpy as np
-from scipy import stats
 from scipy.optimize import nnls
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
@@ -246,8 +245,9 @@ class EnvSettings:
     start_yaw_walk: bool = False
     """Noisy start yaw as the authors' code draws it: z_k = z_(k-1) + N(0, 1) over this env's resets
     (z_0 = 0), yaw = 2 atan(z_k); it drifts towards +-180 deg, i.e. axis-aligned (README deviations)."""
-    reset_mode: str = "inplace"
-    """'inplace' (reset body states, 0.1 ms) or 'exact' (resetSimulation + rebuild, ~75 ms)."""
+    reset_mode: str = "exact"
+    """'exact': resetSimulation + rebuild, every episode as a fresh env's (fast physics ~10 ms without
+    visuals); 'inplace': reset body states (~1 ms), but contact caches carry over between episodes."""
     domain_randomization: bool = False
     """Domain randomization of the authors' code (dynamics per episode, noise per step, policy input only)."""
     pose_every_step: bool = False
@@ -505,6 +505,10 @@ class CubeTrajectoryEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         """Start an episode: new goals, cube start, world reset, one zero-torque substep (t = 0).
 
+        With reset_mode 'exact' (the default) the world is rebuilt, so the episode equals, bit for bit,
+        the one a fresh env gives for the same seed, options and actions, whatever ran before (with
+        start_yaw_walk, the walk's z carries over by its definition).
+
         options: ``{"trajectory": [(t, goal), ...]}`` (goals for the episode; required first t = 0),
         ``{"cube_pose": (position (3,), quaternion (4,))}`` (start pose of the cube).
         """
@@ -587,6 +591,9 @@ class CubeTrajectoryEnv(gym.Env):
         visual-only body and the wall's colour is visual only, so the physics is unchanged."""
         if not self._built:
             raise RuntimeError("Call reset() before render().")
+        if not self._visuals:
+            raise RuntimeError("This episode's world has no visual shapes (render_mode None); make the env "
+                               "with render_mode='rgb_array' (the default of env.make) to render it.")
         cid, t = self._cid, max(self._t, 0)
         goal = self._active_goal(t)
         if self._marker is None:
@@ -765,20 +772,25 @@ class CubeTrajectoryEnv(gym.Env):
     # ---------------------------------------------------------------------------- world building
     def _build(self, cube_pos, cube_orn):
         """(Re)build the world with the official calls in the official order (TriFingerPlatform,
-        SimFinger): plane, fingers, table, containment, joint motors off, joint start, cube."""
+        SimFinger): plane, fingers, table, containment, joint motors off, joint start, cube.
+
+        With render_mode None no visual shapes are loaded (most of a rebuild's time on the fast
+        physics); the bodies, their order and the physics are the same."""
         cid = self._cid
+        self._visuals = self.render_mode is not None
+        no_visuals = 0 if self._visuals else p.URDF_IGNORE_VISUAL_SHAPES
         if self._built:
             p.resetSimulation(physicsClientId=cid)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
         p.setGravity(*GRAVITY, physicsClientId=cid)
         p.setTimeStep(SIM_DT, physicsClientId=cid)
-        p.loadURDF("plane_transparent.urdf", [0, 0, -0.01], physicsClientId=cid)
+        p.loadURDF("plane_transparent.urdf", [0, 0, -0.01], flags=no_visuals, physicsClientId=cid)
         fid = p.loadURDF(
             fileName=self._urdf,
             basePosition=(0, 0, 0),
             baseOrientation=(0, 0, 0, 1),
             useFixedBase=1,
-            flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_SELF_COLLISION,
+            flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_SELF_COLLISION | no_visuals,
             physicsClientId=cid,
         )
         for link in JOINTS:
@@ -795,7 +807,8 @@ class CubeTrajectoryEnv(gym.Env):
             box = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1,
                                     basePosition=[0, 0, 0], baseOrientation=[0, 0, 0, 1],
                                     physicsClientId=cid)
-            p.changeVisualShape(box, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
+            if self._visuals:
+                p.changeVisualShape(box, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
             self._wall = box  # its colour: render's side view leaves it out
         p.setJointMotorControlArray(bodyUniqueId=fid, jointIndices=JOINTS,
                                     controlMode=p.VELOCITY_CONTROL, targetVelocities=[0] * 9,
@@ -814,7 +827,7 @@ class CubeTrajectoryEnv(gym.Env):
         half = TABLE_HALF_EXTENTS
         col = p.createCollisionShape(shapeType=p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
         vis = p.createVisualShape(shapeType=p.GEOM_BOX, halfExtents=half, rgbaColor=TABLE_RGBA,
-                                  physicsClientId=cid)
+                                  physicsClientId=cid) if self._visuals else -1
         table = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                   basePosition=(0, 0, -half[2]), baseOrientation=(0, 0, 0, 1),
                                   baseMass=0, physicsClientId=cid)
@@ -827,21 +840,21 @@ class CubeTrajectoryEnv(gym.Env):
         body; an arc's bounding box overlaps few links, which keeps the pair count low), and the
         official mesh as a visual-only body."""
         cid = self._cid
-        pieces = ring_pieces()
-        for group in np.array_split(np.arange(len(pieces)), FAST_RING_BODIES):
-            obj = _cached_file("containment_ring.obj", _obj_text([pieces[i] for i in group]))
-            col = p.createCollisionShape(shapeType=p.GEOM_MESH, fileName=str(obj), physicsClientId=cid)
+        for obj in ring_files():
+            col = p.createCollisionShape(shapeType=p.GEOM_MESH, fileName=obj, physicsClientId=cid)
             piece = p.createMultiBody(baseCollisionShapeIndex=col, baseVisualShapeIndex=-1,
                                       useMaximalCoordinates=1, physicsClientId=cid)
-            p.changeVisualShape(piece, -1, rgbaColor=(0, 0, 0, 0), physicsClientId=cid)  # not drawn
+            if self._visuals:
+                p.changeVisualShape(piece, -1, rgbaColor=(0, 0, 0, 0), physicsClientId=cid)  # not drawn
         vis = p.createVisualShape(shapeType=p.GEOM_MESH, fileName=CONTAINMENT_STL, rgbaColor=CONTAINMENT_RGBA,
-                                  physicsClientId=cid)
+                                  physicsClientId=cid) if self._visuals else -1
         self._wall = p.createMultiBody(baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis,
                                        useMaximalCoordinates=1, physicsClientId=cid)
 
     def _load_cube(self, pos, orn):
         kwargs = {"globalScaling": self._cube_scale} if self._cube_scale != 1.0 else {}
-        return p.loadURDF(fileName=CUBE_URDF, basePosition=pos, baseOrientation=orn,
+        flags = 0 if self._visuals else p.URDF_IGNORE_VISUAL_SHAPES
+        return p.loadURDF(fileName=CUBE_URDF, basePosition=pos, baseOrientation=orn, flags=flags,
                           physicsClientId=self._cid, **kwargs)
 
     def _reset_inplace(self, cube_pos, cube_orn, reload_cube):
@@ -1111,6 +1124,14 @@ def _cached_file(name, text):
 
 
 @functools.lru_cache(maxsize=1)
+def ring_files():
+    """The "fast" containment's OBJ files, one per static body (neighbouring sectors together)."""
+    pieces = ring_pieces()
+    groups = np.array_split(np.arange(len(pieces)), FAST_RING_BODIES)
+    return [str(_cached_file("containment_ring.obj", _obj_text([pieces[i] for i in g]))) for g in groups]
+
+
+@functools.lru_cache(maxsize=1)
 def ring_pieces():
     """Convex pieces (list of (k, 3) vertex arrays) that replace the containment trimesh in "fast".
 
@@ -1160,9 +1181,11 @@ def _record(env_):
 
 
 def _run_ours(actions, reset_mode, states=None, physics="official"):
-    """Our env from the official start (no noisy reset), resets included; per-step states."""
+    """Our env from the official start (no noisy reset), resets included, rendering nothing (no visual
+    shapes, as train.py's envs); per-step states."""
     e = make("position", noisy_reset=False, reset_mode=reset_mode, episode_steps=actions.shape[1],
              physics=physics)
+    e.render_mode = None
     e.reset(seed=0)  # build the world once before timing
 
     def run():
@@ -1236,25 +1259,27 @@ def _run_reference(actions, states=None, steps_per_action=STEP_SIZE):
 
 
 def benchmark(episodes=6, steps=50, repeats=1, seed=0):
-    """Agent steps per second, resets included, of ours (in-place reset; also exact reset), of the
-    reference loop, and the physics floor (agent steps per second of time spent inside
-    stepSimulation), all on the same random-torque trajectories from the official start, run
-    interleaved; medians over repeats. ``*_cpu`` values use this process's CPU time instead of wall
-    time (less sensitive to other jobs on the machine). bit_identical: ours with exact resets equals
-    the reference loop at every agent step (joint q, dq, applied torque, cube pose). ``fast_*``: our
-    env (in-place reset) on the "fast" physics, side by side; fast_speedup = fast / ours."""
+    """Agent steps per second, resets included, of ours (the default reset, a rebuild; also the
+    in-place reset), of the reference loop, and the physics floor (agent steps per second of time
+    spent inside stepSimulation), all on the same random-torque trajectories from the official start,
+    run interleaved; medians over repeats. ``*_cpu`` values use this process's CPU time instead of
+    wall time (less sensitive to other jobs on the machine). bit_identical: ours equals the reference
+    loop at every agent step (joint q, dq, applied torque, cube pose). ``fast_*``: our env on the
+    "fast" physics, side by side; fast_speedup = fast / ours. ``*_inplace_reset_ratio``: steps/s with
+    the rebuild over steps/s with the in-place reset (the rebuild's cost)."""
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-ACTION_MAX, ACTION_MAX, (episodes, steps, 9)).astype(np.float32)
     n = episodes * steps
-    wall = {"ours": [], "fast": [], "ours_exact": [], "reference": [], "floor": []}
+    wall = {"ours": [], "fast": [], "ours_inplace": [], "fast_inplace": [], "reference": [], "floor": []}
     cpu = {k: [] for k in wall}
     others, identical = [], True
     for rep in range(repeats):
         ours_states, ref_states = [], []
         runs = {
-            "ours": lambda: _run_ours(actions, "inplace"),
-            "fast": lambda: _run_ours(actions, "inplace", physics="fast"),
-            "ours_exact": lambda st=ours_states: _run_ours(actions, "exact", st),
+            "ours": lambda st=ours_states: _run_ours(actions, "exact", st),
+            "fast": lambda: _run_ours(actions, "exact", physics="fast"),
+            "ours_inplace": lambda: _run_ours(actions, "inplace"),
+            "fast_inplace": lambda: _run_ours(actions, "inplace", physics="fast"),
             "reference": lambda st=ref_states: _run_reference(actions, st),
             "floor": lambda: _run_floor(actions),
         }
@@ -1279,8 +1304,10 @@ def benchmark(episodes=6, steps=50, repeats=1, seed=0):
         "fast_steps_per_cpu_s": round(c["fast"], 1),
         "fast_speedup_cpu": round(c["fast"] / c["ours"], 3),
         "fast_hulls": hull_report(),
-        "ours_exact_reset_steps_per_s": round(w["ours_exact"], 1),
-        "speedup_exact_reset": round(w["ours_exact"] / w["reference"], 3),
+        "ours_inplace_reset_steps_per_s": round(w["ours_inplace"], 1),
+        "fast_inplace_reset_steps_per_s": round(w["fast_inplace"], 1),
+        "ours_over_inplace_reset_ratio": round(w["ours"] / w["ours_inplace"], 3),
+        "fast_over_inplace_reset_ratio": round(w["fast"] / w["fast_inplace"], 3),
         "ours_steps_per_cpu_s": round(c["ours"], 1),
         "reference_steps_per_cpu_s": round(c["reference"], 1),
         "floor_steps_per_cpu_s": round(c["floor"], 1),
@@ -1294,139 +1321,22 @@ def benchmark(episodes=6, steps=50, repeats=1, seed=0):
     }
 
 
-# --------------------------------------------------------------------------------------------------
-# Same behaviour, fast vs official physics (python env.py --compare-physics)
-# --------------------------------------------------------------------------------------------------
-
-COMPARE_POLICIES = ("random", "push")
-PUSH_GAIN = 10.0  # N per m: the scripted push pulls every fingertip toward the cube centre
-PUSH_NOISE = 0.05  # Nm, sd of the Gaussian noise added to the push torques
-COMPARE_METRICS = ("cube_displacement", "contact_share", "tip_cube_distance", "tip_z", "tip_r")
-SEED_B_OFFSET = 100_000  # official physics on seeds B = seed + SEED_B_OFFSET + i: its own spread
-
-
-def _push_action(e, rng):
-    """Jacobian-transpose push: tau = sum_i J_i(q)^T k (c - tip_i) + noise, clipped to the action space
-    (J_i: linear Jacobian of fingertip i, pybullet calculateJacobian; c: the true cube centre)."""
-    cid, fid = e._cid, e._fid
-    q, zeros = e._q.tolist(), [0.0] * 9
-    centre = e.cube_state()[0]
-    tau = rng.normal(0.0, PUSH_NOISE, 9)
-    for link, tip in zip(TIP_LINKS, _tip_positions(e)):
-        jac = np.array(p.calculateJacobian(fid, link, [0, 0, 0], q, zeros, zeros, physicsClientId=cid)[0])
-        tau += jac.T @ (PUSH_GAIN * (centre - tip))
-    return np.clip(tau, -ACTION_MAX, ACTION_MAX).astype(np.float32)
-
-
-def _tip_positions(e):
-    return np.array([p.getLinkState(e._fid, link, physicsClientId=e._cid)[4] for link in TIP_LINKS])
-
-
-def _compare_episode(e, seed, policy, steps, actions=None):
-    """One episode from the noisy training start of `seed`; returns (actions, metrics). Metrics:
-    cube displacement (m, start to end), share of agent steps ending with a finger-cube contact,
-    and the fingertips' mean distance to the cube centre, height and radius (m)."""
-    e.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    start = e.cube_state()[0]
-    used, contact, tips, dist = [], [], [], []
-    for k in range(steps):
-        if actions is not None:
-            a = actions[k]
-        elif policy == "random":
-            a = rng.uniform(-ACTION_MAX, ACTION_MAX, 9).astype(np.float32)
-        else:
-            a = _push_action(e, rng)
-        e.step(a)
-        used.append(a)
-        tip = _tip_positions(e)
-        tips.append(tip)
-        dist.append(np.linalg.norm(tip - e.cube_state()[0], axis=1))
-        contact.append(bool(p.getContactPoints(bodyA=e._fid, bodyB=e._cube, physicsClientId=e._cid)))
-    tips = np.array(tips)
-    return np.array(used), {
-        "cube_displacement": float(np.linalg.norm(e.cube_state()[0] - start)),
-        "contact_share": float(np.mean(contact)),
-        "tip_cube_distance": float(np.mean(dist)),
-        "tip_z": float(np.mean(tips[..., 2])),
-        "tip_r": float(np.mean(np.hypot(tips[..., 0], tips[..., 1]))),
-    }
-
-
-def _summary(values):
-    v = np.asarray(values, dtype=np.float64)
-    q10, q50, q90 = np.quantile(v, [0.1, 0.5, 0.9])
-    return {"mean": round(float(v.mean()), 5), "sd": round(float(v.std(ddof=1)), 5),
-            "q10": round(float(q10), 5), "q50": round(float(q50), 5), "q90": round(float(q90), 5)}
-
-
-def _compare_metric(official, fast, official_b):
-    """One metric's summaries on official (seeds A), fast and official (seeds B) and the two
-    comparisons with official(A): difference of the means and Kolmogorov-Smirnov p-value."""
-    res = {"official": _summary(official), "fast": _summary(fast), "official_seed_b": _summary(official_b)}
-    res["mean_diff_fast_vs_official"] = round(float(fast.mean() - official.mean()), 5)
-    res["mean_diff_seed_b_vs_official"] = round(float(official_b.mean() - official.mean()), 5)
-    res["ks_p_fast_vs_official"] = round(float(stats.ks_2samp(fast, official).pvalue), 4)
-    res["ks_p_seed_b_vs_official"] = round(float(stats.ks_2samp(official_b, official).pvalue), 4)
-    return res
-
-
-def compare_physics(episodes=100, steps=30, seed=0, policies=COMPARE_POLICIES):
-    """Distributions of per-episode behaviour on "fast" vs "official" physics, identical actions.
-
-    Per policy: the official physics on seeds A = seed + i (the push is closed loop; its actions are
-    recorded there), the same action sequences and starts replayed on "fast", and the official
-    physics on seeds B = seed + SEED_B_OFFSET + i: the official-vs-official spread between two seeds.
-    For each metric: mean, sd, 10/50/90 % quantiles, the mean difference fast - official(A) beside
-    official(B) - official(A), and two-sample Kolmogorov-Smirnov p-values of both comparisons.
-    """
-    out = {"episodes": episodes, "steps": steps, "seed": seed}
-    envs = {ph: make("position", episode_steps=steps, physics=ph) for ph in PHYSICS_CHOICES}
-    for policy in policies:
-        runs = {"official": [], "fast": [], "official_seed_b": []}
-        for i in range(episodes):
-            acts, m = _compare_episode(envs["official"], seed + i, policy, steps)
-            runs["official"].append(m)
-            runs["fast"].append(_compare_episode(envs["fast"], seed + i, policy, steps, acts)[1])
-            seed_b = seed + SEED_B_OFFSET + i
-            runs["official_seed_b"].append(_compare_episode(envs["official"], seed_b, policy, steps)[1])
-        out[policy] = {metric: _compare_metric(*(np.array([m[metric] for m in v]) for v in runs.values()))
-                       for metric in COMPARE_METRICS}
-    for e in envs.values():
-        e.close()
-    return out
-
-
 def main(argv=None):
-    """CLI: ``python env.py --benchmark`` and ``python env.py --compare-physics`` print one JSON line
-    each; without flags, one random-action episode of --task (a smoke run)."""
+    """CLI: ``python env.py --benchmark`` prints one JSON line; without flags, one random-action
+    episode of --task (a smoke run). (The fast-vs-official comparison: ``evaluate.py --compare-physics``.)"""
     ap = argparse.ArgumentParser(description="TriFingerPro cube env (official simulator physics).")
     ap.add_argument("--benchmark", action="store_true",
                     help="ours vs reference loop vs physics floor, one JSON line")
-    ap.add_argument("--compare-physics", action="store_true",
-                    help="fast vs official physics: behaviour on identical actions, one JSON line")
-    ap.add_argument("--policy", choices=COMPARE_POLICIES, default=None,
-                    help="only this --compare-physics policy")
-    ap.add_argument("--episodes", type=int, default=None,
-                    help="episodes (benchmark 6, --compare-physics 100)")
-    ap.add_argument("--steps", type=int, default=None,
-                    help="agent steps per episode (benchmark 50, compare 30)")
+    ap.add_argument("--episodes", type=int, default=6, help="benchmark episodes")
+    ap.add_argument("--steps", type=int, default=50, help="agent steps per benchmark episode")
     ap.add_argument("--repeats", type=int, default=1, help="benchmark repeats (medians are printed)")
     ap.add_argument("--seed", type=int, default=0, help="random seed")
     ap.add_argument("--task", default="position", choices=["position", "pro"], help="task of the smoke run")
     args = ap.parse_args(argv)
-    if args.episodes is None:
-        args.episodes = 100 if args.compare_physics else 6
-    if args.steps is None:
-        args.steps = 30 if args.compare_physics else 50
     if args.episodes < 1 or args.steps < 1 or args.repeats < 1:
         ap.error("--episodes, --steps and --repeats must be >= 1")
     if args.benchmark:
         print(json.dumps(benchmark(args.episodes, args.steps, args.repeats, args.seed)))
-        return 0
-    if args.compare_physics:
-        policies = (args.policy,) if args.policy else COMPARE_POLICIES
-        print(json.dumps(compare_physics(args.episodes, args.steps, args.seed, policies)))
         return 0
     e = make(args.task)
     e.reset(seed=args.seed)

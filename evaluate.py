@@ -45,10 +45,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy import stats
 
 import ddpg
 import env  # quiet: env.py imports pybullet without its banner
 from ddpg import UsageError
+from env import p as pybullet  # pybullet, imported by env.py without its banner
 from train import arg, progress_bar  # a settings field with its --help text, as train.py's Config
 
 ROOT = Path(__file__).resolve().parent
@@ -133,6 +135,10 @@ class GoalSegments:
 TRAIN_KEYS = ("success", "xy_success", "xy_error", "pos_error", "lifted_any", "lifted_last", "airborne_any",
               "airborne_last")
 """--protocol train: what one training-type test episode reports (the Figure 2 measure, plus lifting)."""
+PRO_TRAIN_KEYS = ("pos_success", "ori_success", "ori_error_deg")
+"""--protocol train --task pro also reports 3-D position success and orientation success (error within
+the r_ori threshold, Eq. 5) at the last step and the orientation error in degrees (mean over the
+steps); 'success' is then pose success, position and orientation together (the env's is_success)."""
 TRAIN_STARTS = ("train", "rrc")  # --start: the noisy training start, or the RRC start (centre, yaw 0)
 
 
@@ -149,22 +155,33 @@ def run_train_episode(policy, task, *, seed=0, physics="official", start="train"
     trajectory (the episode's goals, [(t, goal)]: evaluate() writes it as JSON lists)."""
     e = env.make(task, physics=physics, noisy_reset=start == "train")
     obs, _ = e.reset(seed=seed)
-    score, xy, pos, lifted, airborne = 0.0, [], [], [], []
+    infos = []
     for _ in range(e.unwrapped.max_steps):
         obs, _, _, _, info = e.step(np.asarray(policy(obs), dtype=np.float32))
-        score += info["rrc_score"]
-        xy.append(info["xy_error"])
-        pos.append(info["pos_error"])
-        lifted.append(info["lifted"])
-        airborne.append(info["airborne"])
+        infos.append(info)
         if on_steps is not None:
             on_steps(1)
     e.close()
     return {"start": [float(x) for part in e.unwrapped.initial_cube_pose for x in part],
-            "trajectory": e.unwrapped.trajectory,
-            "success": info["is_success"], "xy_success": info["xy_success"], "xy_error": float(np.mean(xy)),
-            "pos_error": float(np.mean(pos)), "lifted_any": max(lifted), "lifted_last": lifted[-1],
-            "airborne_any": max(airborne), "airborne_last": airborne[-1], "score": score, "steps": len(xy)}
+            "trajectory": e.unwrapped.trajectory, **train_measures(infos, task)}
+
+
+def train_measures(infos, task):
+    """TRAIN_KEYS (and PRO_TRAIN_KEYS for the Pro task), score and steps of one episode's step infos."""
+    def steps(k):
+        return np.array([i[k] for i in infos], dtype=float)
+    last, score = infos[-1], 0.0
+    for i in infos:  # summed in step order, as the RRC scorer (not numpy's pairwise sum)
+        score += i["rrc_score"]
+    out = {"success": last["is_success"], "xy_success": last["xy_success"],
+           "xy_error": float(steps("xy_error").mean()), "pos_error": float(steps("pos_error").mean()),
+           "lifted_any": float(steps("lifted").max()), "lifted_last": last["lifted"],
+           "airborne_any": float(steps("airborne").max()), "airborne_last": last["airborne"],
+           "score": score, "steps": len(infos)}
+    if task == "pro":
+        out.update(pos_success=last["pos_success"], ori_success=last["ori_success"],
+                   ori_error_deg=float(np.degrees(steps("ori_error")).mean()))
+    return out
 
 
 class StuckHeuristic:
@@ -410,7 +427,7 @@ def evaluate_train_protocol(spec, task, s, args):
     s.agent_steps = env.EnvSettings.episode_steps  # for the progress bar
     results = evaluate(spec, task, s)
     summary = {}
-    for k in TRAIN_KEYS:
+    for k in TRAIN_KEYS + (PRO_TRAIN_KEYS if task == "pro" else ()):
         x = np.array([r[k] for r in results], dtype=float)
         summary[k] = {"mean": float(x.mean()), "se": float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1
                       else 0.0}
@@ -420,12 +437,18 @@ def evaluate_train_protocol(spec, task, s, args):
           f"{len(results)} episodes of {s.agent_steps} steps (seed {s.seed}); mean +- SE")
     lift = f"cube centre above {env.LIFT_HEIGHT * 100:.1f} cm"
     air = f"lowest corner above {env.AIRBORNE_CLEARANCE * 100:.1f} cm"
-    labels = {"success": "3-D success at the last step", "xy_success": "xy success at the last step",
+    labels = {"success": "3-D + orientation success at the last step" if task == "pro" else
+              "3-D success at the last step", "xy_success": "xy success at the last step",
               "xy_error": "xy error (mean over steps)", "pos_error": "3-D error (mean over steps)",
               "lifted_any": f"{lift} at some step", "lifted_last": f"{lift} at the last step",
               "airborne_any": f"{air} at some step", "airborne_last": f"{air} at the last step"}
-    for k, label in labels.items():  # the errors in m, the rest shares of episodes
-        print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{' m' * k.endswith('error')}")
+    if task == "pro":
+        labels.update(pos_success="3-D success at the last step", ori_success=(
+            f"orientation within {np.degrees(env.EnvSettings.ori_threshold):.0f} deg at the last step"),
+            ori_error_deg="orientation error (mean over steps)")
+    units = {"xy_error": " m", "pos_error": " m", "ori_error_deg": " deg"}  # the rest: shares of episodes
+    for k, label in labels.items():
+        print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{units.get(k, '')}")
     if args.json:
         write_json(args.json, {"policy": describe(spec), "policy_id": policy_id(spec), "task": task,
                                "protocol": "train", "start": s.start, "seed": s.seed, "physics": s.physics,
@@ -542,16 +565,21 @@ class Tables:
         return path
 
     def run(self, spec, task, dr=False, n=15):
-        """Episodes of a policy spec at the table's scale. Results of checkpoints inside runs_dir are
-        cached beside them (eval-<sim|dr>-<task>-seed0-n<N>-k<steps>.json, keyed by the file's sha256)."""
+        """Episodes of a policy spec at the table's scale. Results of checkpoints inside runs_dir, and
+        at full scale of those in pretrained/ (the KT teacher's Table 4 column), are cached beside them
+        (eval-[<stem>-]<sim|dr>-<task>-seed0-n<N>-k<steps>.json, <stem> for files not named
+        checkpoint.pt; keyed by the file's sha256)."""
         episodes, steps = (min(n, QUICK_EPISODES), QUICK_AGENT_STEPS) if self.quick else (n, RRC_AGENT_STEPS)
         s = EvalSettings(episodes=episodes, task=task, dr=dr, workers=self.workers, agent_steps=steps)
         desc = f"{describe(spec)}{' (DR)' if dr else ''}"
         if spec[0] != "checkpoint":
             return evaluate(spec, task, s, progress=self.progress, desc=desc)
         path = Path(spec[1])
-        cache = path.parent / f"eval-{'dr' if dr else 'sim'}-{task}-seed{s.seed}-n{episodes}-k{steps}.json"
-        use_cache = self.runs_dir.resolve() in path.resolve().parents
+        stem = "" if path.name == "checkpoint.pt" else f"{path.stem}-"
+        name = f"eval-{stem}{'dr' if dr else 'sim'}-{task}-seed{s.seed}-n{episodes}-k{steps}.json"
+        cache = path.parent / name
+        use_cache = (self.runs_dir.resolve() in path.resolve().parents
+                     or (not self.quick and path.resolve().parent == PRETRAINED.resolve().parent))
         doc = json.loads(cache.read_text()) if use_cache and cache.is_file() else {}
         if doc.get("policy_id", {}).get("sha256") == policy_id(spec)["sha256"]:
             return doc["episodes"]
@@ -914,8 +942,10 @@ def compare_curves(runs, out):
     return "\n".join(lines + [f"wrote {out}"])
 
 
-PAIRED_KEYS = ("success", "xy_success", "airborne_last", "lifted_last", "xy_error", "score")
+PAIRED_KEYS = ("success", "xy_success", "airborne_last", "lifted_last", "xy_error", "score", "pos_success",
+               "ori_success", "ori_error_deg")
 """--paired: what two evaluations of the same episodes are compared on (where both files hold it)."""
+LOWER_IS_BETTER = ("xy_error", "ori_error_deg")
 PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "simulator_steps_per_episode")
 """--paired: what must agree for two --json files to hold the same episodes."""
 
@@ -923,7 +953,7 @@ PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "si
 def paired(a_path, b_path):
     """B minus A over the same episodes: for each PAIRED_KEYS measure the mean +- SE of the
     per-episode differences d_i = b_i - a_i (_gap: SE = sd(d) / sqrt(n)), the gap in SE, and on how many
-    episodes B is better (lower is better for xy_error). Both files are `--json` output of one
+    episodes B is better (lower is better for LOWER_IS_BETTER). Both files are `--json` output of one
     protocol, task, seed and physics (RRC files: the same goal trajectories too)."""
     docs = []
     for path in (a_path, b_path):
@@ -959,7 +989,7 @@ def paired(a_path, b_path):
             continue
         d = np.array([y[k] - x[k] for x, y in zip(a["episodes"], b["episodes"])], dtype=float)
         mean, se = _gap(d, 0.0)
-        better = int(np.sum(-d > 0 if k == "xy_error" else d > 0))
+        better = int(np.sum(-d > 0 if k in LOWER_IS_BETTER else d > 0))
         gap = f"{mean / se:+.1f} SE" if se > 0 else "no spread"
         lines.append(f"  {k:14s} {mean:+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
                      f"worse on {int(np.sum(d != 0)) - better})")
@@ -973,6 +1003,110 @@ def _named(doc):
         return f"{i.get('policy') or doc.get('policy')} (no sha256 recorded)"
     return (f"{i['path']} (sha256 {i['sha256'][:16]}, epoch {i.get('epoch')}, "
             f"{i.get('env_steps') or 0:,} env steps)")
+
+
+# == Same behaviour, fast vs official physics (evaluate.py --compare-physics) =================
+
+COMPARE_POLICIES = ("random", "push")
+COMPARE_STEPS = 30  # agent steps per --compare-physics episode
+PUSH_GAIN = 10.0  # N per m: the scripted push pulls every fingertip toward the cube centre
+PUSH_NOISE = 0.05  # Nm, sd of the Gaussian noise added to the push torques
+COMPARE_METRICS = ("cube_displacement", "contact_share", "tip_cube_distance", "tip_z", "tip_r")
+SEED_B_OFFSET = 100_000  # official physics on seeds B = seed + SEED_B_OFFSET + i: its own spread
+
+
+def _push_action(e, rng):
+    """Jacobian-transpose push: tau = sum_i J_i(q)^T k (c - tip_i) + noise, clipped to the action space
+    (J_i: linear Jacobian of fingertip i, pybullet calculateJacobian; c: the true cube centre)."""
+    cid, fid = e._cid, e._fid
+    q, zeros = e._q.tolist(), [0.0] * 9
+    centre = e.cube_state()[0]
+    tau = rng.normal(0.0, PUSH_NOISE, 9)
+    for link, tip in zip(env.TIP_LINKS, _tip_positions(e)):
+        jac = np.array(pybullet.calculateJacobian(fid, link, [0, 0, 0], q, zeros, zeros,
+                                                  physicsClientId=cid)[0])
+        tau += jac.T @ (PUSH_GAIN * (centre - tip))
+    return np.clip(tau, -env.ACTION_MAX, env.ACTION_MAX).astype(np.float32)
+
+
+def _tip_positions(e):
+    return np.array([pybullet.getLinkState(e._fid, link, physicsClientId=e._cid)[4]
+                     for link in env.TIP_LINKS])
+
+
+def _compare_episode(e, seed, policy, steps, actions=None):
+    """One episode from the noisy training start of `seed`; returns (actions, metrics). Metrics:
+    cube displacement (m, start to end), share of agent steps ending with a finger-cube contact,
+    and the fingertips' mean distance to the cube centre, height and radius (m)."""
+    e.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    start = e.cube_state()[0]
+    used, contact, tips, dist = [], [], [], []
+    for k in range(steps):
+        if actions is not None:
+            a = actions[k]
+        elif policy == "random":
+            a = rng.uniform(-env.ACTION_MAX, env.ACTION_MAX, 9).astype(np.float32)
+        else:
+            a = _push_action(e, rng)
+        e.step(a)
+        used.append(a)
+        tip = _tip_positions(e)
+        tips.append(tip)
+        dist.append(np.linalg.norm(tip - e.cube_state()[0], axis=1))
+        contact.append(bool(pybullet.getContactPoints(bodyA=e._fid, bodyB=e._cube, physicsClientId=e._cid)))
+    tips = np.array(tips)
+    return np.array(used), {
+        "cube_displacement": float(np.linalg.norm(e.cube_state()[0] - start)),
+        "contact_share": float(np.mean(contact)),
+        "tip_cube_distance": float(np.mean(dist)),
+        "tip_z": float(np.mean(tips[..., 2])),
+        "tip_r": float(np.mean(np.hypot(tips[..., 0], tips[..., 1]))),
+    }
+
+
+def _summary(values):
+    v = np.asarray(values, dtype=np.float64)
+    q10, q50, q90 = np.quantile(v, [0.1, 0.5, 0.9])
+    return {"mean": round(float(v.mean()), 5), "sd": round(float(v.std(ddof=1)), 5),
+            "q10": round(float(q10), 5), "q50": round(float(q50), 5), "q90": round(float(q90), 5)}
+
+
+def _compare_metric(official, fast, official_b):
+    """One metric's summaries on official (seeds A), fast and official (seeds B) and the two
+    comparisons with official(A): difference of the means and Kolmogorov-Smirnov p-value."""
+    res = {"official": _summary(official), "fast": _summary(fast), "official_seed_b": _summary(official_b)}
+    res["mean_diff_fast_vs_official"] = round(float(fast.mean() - official.mean()), 5)
+    res["mean_diff_seed_b_vs_official"] = round(float(official_b.mean() - official.mean()), 5)
+    res["ks_p_fast_vs_official"] = round(float(stats.ks_2samp(fast, official).pvalue), 4)
+    res["ks_p_seed_b_vs_official"] = round(float(stats.ks_2samp(official_b, official).pvalue), 4)
+    return res
+
+
+def compare_physics(episodes=100, steps=COMPARE_STEPS, seed=0, policies=COMPARE_POLICIES):
+    """Distributions of per-episode behaviour on "fast" vs "official" physics, identical actions.
+
+    Per policy: the official physics on seeds A = seed + i (the push is closed loop; its actions are
+    recorded there), the same action sequences and starts replayed on "fast", and the official
+    physics on seeds B = seed + SEED_B_OFFSET + i: the official-vs-official spread between two seeds.
+    For each metric: mean, sd, 10/50/90 % quantiles, the mean difference fast - official(A) beside
+    official(B) - official(A), and two-sample Kolmogorov-Smirnov p-values of both comparisons.
+    """
+    out = {"episodes": episodes, "steps": steps, "seed": seed}
+    envs = {ph: env.make("position", episode_steps=steps, physics=ph) for ph in env.PHYSICS_CHOICES}
+    for policy in policies:
+        runs = {"official": [], "fast": [], "official_seed_b": []}
+        for i in range(episodes):
+            acts, m = _compare_episode(envs["official"], seed + i, policy, steps)
+            runs["official"].append(m)
+            runs["fast"].append(_compare_episode(envs["fast"], seed + i, policy, steps, acts)[1])
+            seed_b = seed + SEED_B_OFFSET + i
+            runs["official_seed_b"].append(_compare_episode(envs["official"], seed_b, policy, steps)[1])
+        out[policy] = {metric: _compare_metric(*(np.array([m[metric] for m in v]) for v in runs.values()))
+                       for metric in COMPARE_METRICS}
+    for e in envs.values():
+        e.close()
+    return out
 
 
 # == Command line ============================================================================
@@ -1000,6 +1134,8 @@ def parse_args(argv=None):
         "progress.csv; several runs: their Figure 2 measures side by side (OUT_DIR/curve-RUN1-vs-RUN2.png)")
     add("--paired", metavar=("A.json", "B.json"), nargs=2, help="B minus A over the same episodes "
         "(two --json files of one protocol, seed and physics): mean +- SE per measure")
+    add("--compare-physics", action="store_true", help="fast vs official physics: behaviour of a random and "
+        f"a scripted push policy on identical actions, --episodes of {COMPARE_STEPS} steps, one JSON line")
     add("--runs-dir", default="runs", help="where the runs live (default runs)")
     add("--out-dir", default="figures", help="where figures are written (default figures)")
     add("--quick", action="store_true", help="minutes-scale version (numbers not comparable)")
@@ -1012,6 +1148,8 @@ def main(argv=None):
     try:
         if args.paired:
             print(paired(*args.paired))
+        elif args.compare_physics:
+            print(json.dumps(compare_physics(args.episodes, seed=args.seed)))
         elif args.curve and len(args.curve) > 1:
             names = "-vs-".join(Path(r).name for r in args.curve)
             print(compare_curves(args.curve, Path(args.out_dir) / f"curve-{names}.png"))

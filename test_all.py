@@ -45,6 +45,12 @@ env.py
     -> test_env_relabel_mask_window_and_bounds
   domain randomization: dynamics per episode, noise per step, in the policy input only
     -> test_env_domain_randomization_noise_only_in_policy_input
+  reset(seed=s) gives the fresh env's episode whatever ran before (world rebuilt; no visual shapes
+  without rendering, same physics); reset_mode='inplace' keeps contact caches (negative control)
+    -> test_env_reset_seed_gives_the_fresh_env_episode_whatever_ran_before,
+       test_env_negative_control_inplace_reset_carries_the_previous_episode,
+       test_env_gymnasium_make_after_check_env_equals_a_fresh_env_make,
+       test_env_render_without_visual_shapes_says_how_to_get_them
   reset_mode='inplace': the same physics model as a fresh world
     -> test_env_inplace_reset_restores_start_state_same_physics
   a Gymnasium env; bad actions and settings are refused in one sentence
@@ -187,6 +193,10 @@ evaluate.py
     -> test_evaluate_same_seed_same_trajectories
   --protocol train: training-type episodes, errors by hand, mean +- SE, both starts
     -> test_evaluate_train_protocol_errors_and_standard_errors_by_hand
+  --protocol train --task pro: orientation success, orientation error (deg), pose success; paired
+    -> test_evaluate_pro_screen_measures_of_hand_made_steps,
+       test_evaluate_pro_screen_orientation_of_a_cube_left_alone,
+       test_evaluate_paired_pro_screen_orientation_lower_is_better
   --stuck: 7 random actions after 50 steps more than 4 cm off in xy
     -> test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails
   RRC episodes count goal segments that end within 2 cm and drops of a lifted cube
@@ -196,9 +206,11 @@ evaluate.py
        test_evaluate_learning_curve_panels_from_progress,
        test_evaluate_compare_curves_two_runs_per_agent_and_trend
   the KT teacher: the one the KT runs used, else the shipped policy, else runs/position-s123
+    -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
+  Table 4's TEACHER column: evaluated once into a file beside the teacher (pretrained/), then read
+    -> test_evaluate_table4_teacher_column_is_computed_once_into_a_file_beside_it
   the KT figure: reward panels; the paper's four claims judged holds / does not / within noise
     -> test_evaluate_kt_figure_reward_panels_and_claim_verdicts
-    -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
   the paper's numbers (paper_data.json) agree across its tables (each Avg row is its column's mean)
     -> test_evaluate_paper_numbers_agree_across_tables
   a bad checkpoint or one of the other task exits 2 in one sentence; --position-goal-only
@@ -703,6 +715,75 @@ def test_env_inplace_reset_restores_start_state_same_physics():
             b.step(act)
             assert np.abs(a.cube_state()[0] - b.cube_state()[0]).max() < 1e-4
             assert np.abs(a.robot_state()[0] - b.robot_state()[0]).max() < 1e-4
+
+
+def _env_aba(make_env, steps=25):
+    """Episodes A (seed 3), B (seed 5), A again in one env and A in a fresh env from make_env(), the
+    same random torques each time: every observation and achieved goal, stacked per episode."""
+    acts = _env_actions(0, steps)
+
+    def episode(e, seed):
+        obs, _ = e.reset(seed=seed)
+        rows = [np.r_[obs["observation"], obs["achieved_goal"], obs["desired_goal"]]]
+        for a in acts:
+            obs, *_ = e.step(a)
+            rows.append(np.r_[obs["observation"], obs["achieved_goal"], obs["desired_goal"]])
+        return np.array(rows)
+
+    e = make_env()
+    first, _, again = episode(e, 3), episode(e, 5), episode(e, 3)
+    return first, again, episode(make_env(), 3)
+
+
+@pytest.mark.parametrize("physics", ["official", "fast"])
+@pytest.mark.parametrize("task", ["position", "pro"])
+def test_env_reset_seed_gives_the_fresh_env_episode_whatever_ran_before(task, physics):
+    """The default reset rebuilds the world: A, B, A in one env equals A in a fresh env, bit for bit,
+    with and without domain randomization, in train and rrc mode. The reused env renders nothing
+    (no visual shapes), the fresh one is env.make's default (with them): the same physics too."""
+    for dr in (False, True):
+        for mode in ("train", "rrc"):
+            render_modes = iter([None, "rgb_array"])  # the reused env, then the fresh one
+
+            def make_env(dr=dr, mode=mode, render_modes=render_modes):
+                e = env.make(task, physics=physics, domain_randomization=dr, mode=mode)
+                e.render_mode = next(render_modes)
+                return e
+            first, again, fresh = _env_aba(make_env)
+            assert np.array_equal(first, again) and np.array_equal(first, fresh), (dr, mode)
+            assert np.abs(first[-1, 27:30] - first[0, 27:30]).max() > 0.005  # the fingers moved the cube
+
+
+@pytest.mark.parametrize("physics", ["official", "fast"])
+def test_env_negative_control_inplace_reset_carries_the_previous_episode(physics):
+    """reset_mode 'inplace' (body states reset, the contact caches kept): the second seed-3 episode
+    differs from the first, while its first episode still equals a fresh env's."""
+    first, again, fresh = _env_aba(lambda: env.make("position", physics=physics, reset_mode="inplace"))
+    assert np.array_equal(first, fresh)
+    assert not np.array_equal(first, again)
+
+
+def test_env_gymnasium_make_after_check_env_equals_a_fresh_env_make():
+    """check_env resets and steps the env; the next seeded episode is still a fresh env.make's."""
+    acts = _env_actions(7, 30)
+    for task, gym_id in env.GYM_IDS.items():
+        wrapped, raw = gym.make(gym_id, physics="fast"), env.make(task, physics="fast")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            check_env(wrapped.unwrapped, skip_render_check=True)
+        obs_w, obs = wrapped.reset(seed=11)[0], raw.reset(seed=11)[0]
+        for a in acts:
+            assert all(np.array_equal(obs[k], obs_w[k]) for k in obs)
+            (obs, *rest), (obs_w, *rest_w) = raw.step(a), wrapped.step(a)
+            assert rest[:3] == rest_w[:3]
+
+
+def test_env_render_without_visual_shapes_says_how_to_get_them():
+    e = env.make("position", physics="fast")
+    e.render_mode = None
+    e.reset(seed=0)
+    with pytest.raises(RuntimeError, match="render_mode='rgb_array'"):
+        e.render()
 
 
 def test_env_start_yaw_walk_is_the_authors_random_walk_and_the_default_is_fresh():
@@ -3103,6 +3184,61 @@ def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, st
     assert evaluate.main(args[:-2] + ["--stuck"]) == 2  # RRC-only options are refused
 
 
+def test_evaluate_pro_screen_measures_of_hand_made_steps():
+    """train_measures on a hand-made 3-step Pro episode: orientation errors 0.1, 0.2, 0.3 rad give
+    the mean 0.2 rad = 11.459 deg; the last step decides pos / ori / pose success and xy success;
+    the score is the sum of the steps' rrc_score. The position task reports no orientation."""
+    base = {"xy_error": 0.01, "pos_error": 0.02, "lifted": 1.0, "airborne": 0.0, "rrc_score": -2.0}
+    infos = [{**base, "ori_error": 0.1, "is_success": 1.0, "pos_success": 1.0, "ori_success": 1.0,
+              "xy_success": 1.0},
+             {**base, "ori_error": 0.2, "is_success": 1.0, "pos_success": 1.0, "ori_success": 1.0,
+              "xy_success": 1.0},
+             {**base, "ori_error": 0.3, "is_success": 0.0, "pos_success": 0.0, "ori_success": 1.0,
+              "xy_success": 1.0, "lifted": 0.0}]
+    m = evaluate.train_measures(infos, "pro")
+    assert m["ori_error_deg"] == pytest.approx(0.2 * 180 / math.pi)
+    assert (m["success"], m["pos_success"], m["ori_success"], m["xy_success"]) == (0.0, 0.0, 1.0, 1.0)
+    assert (m["lifted_any"], m["lifted_last"], m["score"], m["steps"]) == (1.0, 0.0, -6.0, 3)
+    position = evaluate.train_measures(infos, "position")
+    assert not {"ori_error_deg", "ori_success", "pos_success"} & set(position)
+
+
+def test_evaluate_pro_screen_orientation_of_a_cube_left_alone():
+    """--protocol train --task pro with the fingers held still: the cube keeps its start pose, so the
+    orientation error of each step is the angle between its goal's quaternion and the start
+    quaternion (scipy's Rotation, written out here), and the successes follow from the last goal."""
+    for seed in (3, 4):
+        ep = evaluate.run_train_episode(_evaluate_hold_fingers, "pro", seed=seed, physics="fast")
+        e = env.make("pro", physics="fast")
+        e.reset(seed=seed)
+        p0, q0 = (np.array(x) for x in e.unwrapped.initial_cube_pose)
+        goals = np.array([e.unwrapped.trajectory[k // 30][1] for k in range(90)])
+        angles = [_env_angle(g[3:], q0) for g in goals]
+        assert ep["ori_error_deg"] == pytest.approx(np.degrees(np.mean(angles)), abs=0.05)
+        ori_ok, pos_ok = angles[-1] <= 0.384, np.linalg.norm(goals[-1, :3] - p0) <= 0.02
+        assert (ep["ori_success"], ep["pos_success"], ep["success"]) == (ori_ok, pos_ok, ori_ok and pos_ok)
+
+
+def test_evaluate_paired_pro_screen_orientation_lower_is_better(tmp_path, capsys):
+    """--paired pairs the Pro screen's measures: ori_error_deg A 100, 120, 110 / B 90, 130, 100 gives
+    d = -10, +10, -10 (mean -3.3333, SE 6.6667; lower is better: B better on 2, worse on 1);
+    ori_success A 0, 0, 1 / B 1, 0, 1 gives +0.3333 +- 0.3333 (better on 1)."""
+    def doc(ori, ok):
+        eps = [{"ori_error_deg": a, "ori_success": b, "start": [0.01 * i, 0, 0.0325, 0, 0, 0, 1]}
+               for i, (a, b) in enumerate(zip(ori, ok))]
+        return {"policy": "p", "task": "pro", "protocol": "train", "start": "train", "seed": 0,
+                "physics": "official", "episodes": eps}
+    (tmp_path / "a.json").write_text(json.dumps(doc([100, 120, 110], [0, 0, 1])))
+    (tmp_path / "b.json").write_text(json.dumps(doc([90, 130, 100], [1, 0, 1])))
+    assert evaluate.main(["--paired", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[3:]}
+    assert set(rows) == {"ori_error_deg", "ori_success"}
+    assert rows["ori_error_deg"].split()[1:4] == ["-3.3333", "+-", "6.6667"]
+    assert "B better on 2 of 3, worse on 1)" in rows["ori_error_deg"]
+    assert rows["ori_success"].split()[1:4] == ["+0.3333", "+-", "0.3333"]
+    assert "B better on 1 of 3, worse on 0)" in rows["ori_success"]
+
+
 def test_evaluate_goal_segments_reached_and_drops_hand_counted():
     """GoalSegments on a hand-made 6-step episode: goal A (high) for 3 steps, then goal B (on the
     floor) for 3. A ends 1 cm off (reached, radius 2 cm), B ends 3 cm off (not reached). The cube is
@@ -3379,6 +3515,38 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
                      "0.0300/3.0000", "0.1654/2.5957", "0.0400/4.0000", "0.0215/2.0159", "0.0241/2.2000"]
     assert any("--preset dr-scratch --seed 0" in x for x in raw)
+
+
+def test_evaluate_table4_teacher_column_is_computed_once_into_a_file_beside_it(tmp_path, monkeypatch):
+    """The teacher, a file in pretrained/ outside the runs folder: the first --table 4 evaluates it
+    and writes pretrained/eval-<stem>-sim-pro-seed0-n15-k2400.json (its sha256 inside); the second
+    reads that file and evaluates nothing; a changed teacher file is evaluated again."""
+    runs, pretrained = tmp_path / "runs", tmp_path / "pretrained"
+    pretrained.mkdir()
+    teacher = pretrained / "kt-teacher.pt"
+    _evaluate_write_ckpt(teacher, "position")
+    monkeypatch.setattr(evaluate, "PRETRAINED", pretrained / "position.pt")
+    for preset in evaluate.TABLE4_METHODS.values():
+        _evaluate_fake_run(runs, f"{preset}-s123", [-1.0], task="pro", config={"teacher": str(teacher)},
+                           extra={"pos_dev_m": 0.01, "ori_dev_deg": 70.0, "rrc2020_score": -1.0})
+    calls = []
+
+    def fake_evaluate(spec, task, s, **kwargs):
+        calls.append((spec[0], task, s.episodes, s.agent_steps))
+        return [{"score": -5.0, "pos_dev_m": 0.0523, "ori_dev_deg": 121.5, "rrc2020_score": -2.0}]
+
+    monkeypatch.setattr(evaluate, "evaluate", fake_evaluate)
+    first = evaluate.table4(evaluate.Tables(runs, progress=False))
+    cache = pretrained / "eval-kt-teacher-sim-pro-seed0-n15-k2400.json"
+    assert calls == [("checkpoint", "pro", 15, evaluate.RRC_AGENT_STEPS)] and cache.is_file()
+    sha256 = hashlib.sha256(teacher.read_bytes()).hexdigest()
+    assert json.loads(cache.read_text())["policy_id"]["sha256"] == sha256
+    assert evaluate.table4(evaluate.Tables(runs, progress=False)) == first and len(calls) == 1
+    ours = next(line for line in first.splitlines() if line.startswith("orientation dev_angle (deg), ours"))
+    assert ours.split()[-1] == "121.5"
+    _evaluate_write_ckpt(teacher, "position")  # another teacher file (fresh random weights): evaluated anew
+    evaluate.table4(evaluate.Tables(runs, progress=False))
+    assert len(calls) == 2
 
 
 def _evaluate_kt_progress(folder, pos, ori, xy, epochs=25):

@@ -42,7 +42,7 @@ Usage (one machine; train.py spawns the workers itself, default one per CPU core
     python train.py --resume runs/position-s123       # continue a stopped run (with its buffers)
     python train.py --preset position --physics fast --hours 2.5   # fast physics, stop in time
     python train.py --preset dr-tune --init-from pretrained/position.pt
-    python train.py --preset pro-collect --teacher pretrained/position.pt
+    python train.py --preset pro-collect --teacher pretrained/kt-teacher.pt
     python train.py --env-id FetchReach-v4 --env-module gymnasium_robotics
     python train.py --benchmark                       # env steps/s: 8 agents as 2 and 8 workers, 2 agents
 
@@ -125,8 +125,8 @@ class Config:
     start_yaw_walk: bool = arg(False, "start yaw as the authors' code draws it, a random walk over each "
                                "worker's resets (z += N(0, 1), yaw = 2 atan(z)); default: a fresh "
                                "2 atan(N(0, 1)) per episode")
-    reset_mode: str = arg("inplace", "env reset: 'inplace' (reset body states, fast) or 'exact' (rebuild the "
-                                     "world, as the reference)")
+    reset_mode: str = arg("exact", "env reset: 'exact' (rebuild the world, as the reference: each episode "
+                                   "as a fresh env's) or 'inplace' (reset body states; keeps contact caches)")
     physics: str = arg("official", "collision geometry: 'official' (trifinger_simulation's) or 'fast' "
                                    "(coarser hulls, env.py); may change between resumes")
     robot: str = arg("current", "finger URDF: 'current' (robot_properties_fingers 2.0.2) or 'rrc2021' (the "
@@ -543,10 +543,12 @@ def make_env(cfg):
         return gym.make(cfg.env_id)
     import env as cube_env  # imported here so that --env-id runs need no PyBullet
 
-    return cube_env.make(cfg.task, reward=cfg.reward, domain_randomization=cfg.domain_randomization,
-                         xy_threshold=cfg.xy_threshold, ori_threshold=cfg.ori_threshold,
-                         reset_mode=cfg.reset_mode, physics=cfg.physics, robot=cfg.robot,
-                         start_yaw_walk=cfg.start_yaw_walk)
+    e = cube_env.make(cfg.task, reward=cfg.reward, domain_randomization=cfg.domain_randomization,
+                      xy_threshold=cfg.xy_threshold, ori_threshold=cfg.ori_threshold,
+                      reset_mode=cfg.reset_mode, physics=cfg.physics, robot=cfg.robot,
+                      start_yaw_walk=cfg.start_yaw_walk)
+    e.render_mode = None  # training never renders: no visual shapes to load at each rebuild
+    return e
 
 
 def episode_length(env):
