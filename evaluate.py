@@ -401,16 +401,21 @@ def cmd_evaluate(args):
     shown = args.video_episode - 1  # the episode --video records, counted from 0
     results = evaluate(spec, task, s, render_steps=steps if args.video else 0, render_episode=shown)
     print_evaluation(results, task, spec, s, quick=args.quick)
-    if args.json:  # everything needed to replay: each episode's goal trajectory (t, goal), score, deviations
-        write_json(args.json, {
-            "policy": describe(spec), "policy_id": policy_id(spec), "task": task, "seed": s.seed,
-            "physics": s.physics, "simulation": "domain-randomised" if s.dr else "standard",
-            "stuck_heuristic": s.stuck, "simulator_steps_per_episode": s.agent_steps * env.STEP_SIZE,
-            "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
-            "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}})
+    if args.json:
+        write_json(args.json, rrc_doc(spec, task, s, results))
     if args.video:
         print(f"wrote {args.video} ({env.save_video(results[shown]['frames'], args.video)} of episode "
               f"{args.video_episode})")
+
+
+def rrc_doc(spec, task, s, results):
+    """The --json document of an RRC evaluation: everything needed to replay it (each episode's goal
+    trajectory (t, goal), score, deviations) and to pair it (--paired)."""
+    return {"policy": describe(spec), "policy_id": policy_id(spec), "task": task, "seed": s.seed,
+            "physics": s.physics, "simulation": "domain-randomised" if s.dr else "standard",
+            "stuck_heuristic": s.stuck, "simulator_steps_per_episode": s.agent_steps * env.STEP_SIZE,
+            "episodes": [{k: v for k, v in r.items() if k != "frames"} for r in results],
+            "summary": {k: {"mean": m, "sd": sd} for k, (m, sd) in summarize(results, task).items()}}
 
 
 def write_json(path, doc):
@@ -584,8 +589,8 @@ class Tables:
         if doc.get("policy_id", {}).get("sha256") == policy_id(spec)["sha256"]:
             return doc["episodes"]
         res = evaluate(spec, task, s, progress=self.progress, desc=desc)
-        if use_cache:
-            cache.write_text(json.dumps({"policy_id": policy_id(spec), "episodes": res}))
+        if use_cache:  # an --json file: --paired reads it too
+            write_json(cache, rrc_doc(spec, task, s, res))
         return res
 
     def episodes(self, preset, seed, task="position", dr=False, n=15):
@@ -943,9 +948,9 @@ def compare_curves(runs, out):
 
 
 PAIRED_KEYS = ("success", "xy_success", "airborne_last", "lifted_last", "xy_error", "score", "pos_success",
-               "ori_success", "ori_error_deg")
+               "ori_success", "ori_error_deg", "pos_dev_m", "ori_dev_deg")
 """--paired: what two evaluations of the same episodes are compared on (where both files hold it)."""
-LOWER_IS_BETTER = ("xy_error", "ori_error_deg")
+LOWER_IS_BETTER = ("xy_error", "ori_error_deg", "pos_dev_m", "ori_dev_deg")
 PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "simulator_steps_per_episode")
 """--paired: what must agree for two --json files to hold the same episodes."""
 
