@@ -886,8 +886,16 @@ def kt_verdicts(cols):
                   f"last pose reward {means({k: pose[k] for k in ('ACTOR', 'ACTOR-CRITIC', 'COLLECT')})}")]
 
 
+CURVE_COLUMNS = ("success_rate", "xy_success", "test_score", "xy_error", "pos_error", "ori_error")
+"""--curve RUN: the progress.csv columns drawn for a position-task run (where logged)."""
+PRO_CURVE_COLUMNS = ("success_rate", "pos_success", "ori_success", "xy_success", "reward_pos", "reward_ori",
+                     "reward_pose", "ori_error", "lifted_last", "q_mean", "critic_loss")
+"""--curve RUN of a Pro run (one that logs reward_ori): pose, position and orientation success, the
+three test rewards (the KT figure's panels), orientation error, lifting and the critic's scale."""
+
+
 def learning_curve(run, out=None):
-    """One run's learning curves (success rates, test score, pose errors where logged) vs env steps,
+    """One run's learning curves (CURVE_COLUMNS, or PRO_CURVE_COLUMNS, where logged) vs env steps,
     drawn from its progress.csv into `out` (default <run>/learning_curve.png)."""
     path = Path(run) / "progress.csv"
     if not path.is_file():
@@ -896,7 +904,7 @@ def learning_curve(run, out=None):
     cols = read_progress(path)
     x = _column(cols, "env_steps", path)
     panels = [(f"{c} vs experience", "environment steps (all workers)", c, {Path(run).name: (x, cols[c], 1)})
-              for c in ("success_rate", "xy_success", "test_score", "xy_error", "pos_error", "ori_error")
+              for c in (PRO_CURVE_COLUMNS if "reward_ori" in cols else CURVE_COLUMNS)
               if c in cols and np.isfinite(cols[c]).any()]
     out = Path(out) if out else Path(run) / "learning_curve.png"
     _plot(panels, out)

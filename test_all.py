@@ -3652,6 +3652,14 @@ def test_evaluate_learning_curve_panels_from_progress(tmp_path, monkeypatch):
     assert "3 epochs" in msg and "3,000 env steps" in msg
     with pytest.raises(ddpg.UsageError):
         evaluate.learning_curve(tmp_path / "missing")
+    pro = tmp_path / "pro-actor-critic-s123"  # a Pro run (it logs reward_ori): the KT panels
+    pro.mkdir()
+    (pro / "progress.csv").write_text("epoch,env_steps,success_rate,xy_success,test_score,reward_pos,"
+                                      "reward_ori,reward_pose,ori_success,q_mean\n"
+                                      "0,79200,0.0,0.7,-900,-100,-89,-189,0.03,-12\n")
+    evaluate.learning_curve(pro)
+    assert [p[2] for p in seen["panels"]] == ["success_rate", "ori_success", "xy_success", "reward_pos",
+                                              "reward_ori", "reward_pose", "q_mean"]
 
 
 def test_evaluate_compare_curves_two_runs_per_agent_and_trend(tmp_path, monkeypatch):
