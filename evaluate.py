@@ -792,7 +792,7 @@ def figure(t: Tables, which, out_dir="figures"):
     if which not in FIGURES:
         raise UsageError(f"--figure {which}: choose {', '.join(FIGURES)}.")
     name, headline, outcome, panel_specs, presets, seeds = FIGURES[which]
-    kt = which == "kt"  # Figure 2 and dr: x per agent and trend lines; kt: x in all, raw curves, verdicts
+    kt = which == "kt"  # Figure 2 and dr: x per agent and trend lines; kt: x in epochs, raw curves, verdicts
     if kt:
         t.teacher()  # the KT runs need the teacher (listed or trained first)
     found = {label: [p for p in (t.need(preset, seed, "progress.csv") for seed in seeds) if p is not None]
@@ -800,18 +800,18 @@ def figure(t: Tables, which, out_dir="figures"):
     runs = {label: paths for label, paths in found.items() if paths}  # a variant with no run is not drawn
     progress = {p: read_progress(p) for paths in runs.values() for p in paths}
     lines, panels = [headline, "Paper: " + outcome, "Ours:"], []
-    xlabel = "environment steps" + ("" if kt else " per agent")
+    xlabel = "epoch (79,200 env steps with 8 agents)" if kt else "environment steps per agent"
     for title, ylabel, column, fmt in panel_specs:
         curves = {}
         for label, paths in runs.items():
             n = min(len(_column(progress[p], "env_steps", p)) for p in paths)
             y = np.mean([_column(progress[p], column, p)[:n] for p in paths], axis=0)
-            x = progress[paths[0]]["env_steps"][:n]
+            x = progress[paths[0]]["epoch" if kt else "env_steps"][:n]
             curves[label] = (x, y, len(paths)) if kt else \
                 (x / run_agents(paths[0].parent), y, len(paths), trend(x, y))
         panels.append((title, xlabel, ylabel, curves))
         lines += [f" {title}:"] if len(panel_specs) > 1 else []
-        lines += [f"  {label:<48} final {fmt.format(c[1][-1])} at {c[0][-1]:,.0f}"
+        lines += [f"  {label:<48} final {fmt.format(c[1][-1])} at {'epoch ' * kt}{c[0][-1]:,.0f}"
                   + (f" per agent (trend {c[3][-1]:.3f})" if c[3:] else "") for label, c in curves.items()]
     if kt:
         lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items()})
@@ -843,15 +843,17 @@ def _above(a, others):
 
 def kt_verdicts(cols):
     """The paper's four KT claims, each 'holds' / 'does not hold' / 'within noise' (the gap is under
-    KT_SE standard errors, paired by epoch), with the numbers it was judged on: means
-    over the first / last KT_WINDOW epochs of the test episodes' xy success and rewards
-    (reward_pos = r_xy + r_z, reward_ori = r_ori, reward_pose = both, per 90-step episode)."""
+    KT_SE standard errors, paired by epoch), with the numbers it was judged on: means over the first
+    / last KT_WINDOW of the epochs all four runs have (a longer run is cut to the common epochs) of
+    the test episodes' xy success and rewards (reward_pos = r_xy + r_z, reward_ori = r_ori,
+    reward_pose = both, per 90-step episode)."""
     missing = [m for m in TABLE4_METHODS if m not in cols]
     if missing:
         return [" Verdicts on the paper's claims: need all four runs (missing: " + ", ".join(missing) + ")."]
+    n = min(len(_column(cols[k], "reward_pose", k)) for k in TABLE4_METHODS)  # the common epochs
 
     def w(column, part):
-        window = slice(None, KT_WINDOW) if part == "first" else slice(-KT_WINDOW, None)
+        window = slice(None, min(KT_WINDOW, n)) if part == "first" else slice(max(0, n - KT_WINDOW), n)
         return {k: np.asarray(_column(cols[k], column, k), float)[window] for k in TABLE4_METHODS}
 
     def others(vals, k):
@@ -869,8 +871,8 @@ def kt_verdicts(cols):
     lowest = {k: -v for k, v in pose.items()}
     fails = _above(lowest["SCRATCH"], others(lowest, "SCRATCH"))
     fails = fails if scratch_xy < 0.05 else "does not hold"
-    return [f" Verdicts on the paper's claims (means over the first / last {KT_WINDOW} epochs; "
-            f"'within noise': a gap under {KT_SE:g} standard errors, paired by epoch):",
+    return [f" Verdicts on the paper's claims (means over the first / last {KT_WINDOW} of the {n} epochs "
+            f"all four runs have; 'within noise': a gap under {KT_SE:g} standard errors, paired by epoch):",
             claim("SCRATCH completely fails (lowest last pose reward, last xy success < 0.05)", fails,
                   f"last pose reward {means(pose)}; SCRATCH last xy success {scratch_xy:.2f}"),
             claim("ACTOR-CRITIC reaches positions from the beginning (highest first position reward)",

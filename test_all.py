@@ -209,7 +209,8 @@ evaluate.py
     -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
   Table 4's TEACHER column: evaluated once into a file beside the teacher (pretrained/), then read
     -> test_evaluate_table4_teacher_column_is_computed_once_into_a_file_beside_it
-  the KT figure: reward panels; the paper's four claims judged holds / does not / within noise
+  the KT figure: reward panels on one epoch axis; the paper's four claims judged holds / does not /
+  within noise over the epochs all four runs have
     -> test_evaluate_kt_figure_reward_panels_and_claim_verdicts
   the paper's numbers (paper_data.json) agree across its tables (each Avg row is its column's mean)
     -> test_evaluate_paper_numbers_agree_across_tables
@@ -3558,7 +3559,7 @@ def _evaluate_kt_progress(folder, pos, ori, xy, epochs=25):
             f.write(f"{e},{(e + 1) * 9900},1.0,0.0,{xy},{p},{o},{p + o}\n")
 
 
-def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
+def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path, monkeypatch):
     """--figure kt draws reward_pos / reward_ori / reward_pose and judges the paper's four claims on
     the first / last 10 epochs: all hold on curves made to fit them; reordering two schemes makes
     exactly the claims that depend on them fail; two equal curves are 'within noise'; a missing
@@ -3588,6 +3589,18 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path):
     assert evaluate._above(np.array([1.0, 2, 3]), [np.zeros(3)]) == "holds"  # gap 2 > 2 x 0.577
     assert evaluate._above(np.array([1.0, 2, 3]), [np.full(3, 1.5)]) == "within noise"  # 0.5 < 1.15
     assert evaluate._above(np.zeros(3), [np.array([1.0, 2, 3])]) == "does not hold"
+    # ACTOR-CRITIC trained on to 100 epochs, its later ones far worse: the verdicts judge the 25
+    # epochs all four runs have, so they do not move; the figure draws all 100 on the epoch axis
+    _evaluate_kt_progress(runs / "pro-collect-s123", (-70, -30), (-90, -50), 0.3)
+    _evaluate_kt_progress(runs / "pro-actor-s123", (-60, -50), (-85, -80), 0.2)
+    with open(runs / "pro-actor-critic-s123" / "progress.csv", "a") as f:
+        f.writelines(f"{e},{(e + 1) * 9900},1.0,0.0,0.0,-500,-90,-590\n" for e in range(25, 100))
+    seen = _spy_on_plot(monkeypatch)
+    out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
+    assert "of the 25 epochs all four runs have" in out
+    assert [line.split(maxsplit=1)[0] for line in out.splitlines() if "hold" in line[:16]] == ["holds"] * 5
+    x, _, _ = seen["panels"][0][3]["ACTOR-CRITIC"]
+    assert list(x) == list(range(100)) and "epoch" in seen["panels"][0][1]
     shutil.rmtree(runs / "pro-collect-s123")
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
     assert "need all four runs (missing: COLLECT)" in out and "holds" not in out
