@@ -37,6 +37,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -473,6 +474,7 @@ RAW_KINDS = {"DR": ("dr-scratch", "trained with DR from scratch"),
 TABLE4_METHODS = {"ACTOR-CRITIC": "pro-actor-critic", "ACTOR": "pro-actor", "COLLECT": "pro-collect",
                   "SCRATCH": "pro-scratch"}
 KT_PRESETS = ("pro-actor-critic", "pro-actor", "pro-collect")  # the runs that need a teacher
+KT_EQUAL_EPOCH = 25  # Table 4 also shows ACTOR-CRITIC's kept epoch 25: the other schemes' budget (README)
 KT_BUDGET = ("workers", "agents", "physics", "epochs")  # what a missing KT run copies from an existing one
 FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers), panels, runs, seeds
     "2": ("figure2", "Figure 2: success rate (final goal achieved) vs env steps, mean over seeds.",
@@ -573,7 +575,8 @@ class Tables:
         """Episodes of a policy spec at the table's scale. Results of checkpoints inside runs_dir, and
         at full scale of those in pretrained/ (the KT teacher's Table 4 column), are cached beside them
         (eval-[<stem>-]<sim|dr>-<task>-seed0-n<N>-k<steps>.json, <stem> for files not named
-        checkpoint.pt; keyed by the file's sha256)."""
+        checkpoint.pt; a kept checkpoint-e<N>.pt on the 15 RRC trajectories: eval-e<N>-official.json,
+        the file `evaluate.py CKPT --json` writes for it; keyed by the file's sha256)."""
         episodes, steps = (min(n, QUICK_EPISODES), QUICK_AGENT_STEPS) if self.quick else (n, RRC_AGENT_STEPS)
         s = EvalSettings(episodes=episodes, task=task, dr=dr, workers=self.workers, agent_steps=steps)
         desc = f"{describe(spec)}{' (DR)' if dr else ''}"
@@ -582,6 +585,9 @@ class Tables:
         path = Path(spec[1])
         stem = "" if path.name == "checkpoint.pt" else f"{path.stem}-"
         name = f"eval-{stem}{'dr' if dr else 'sim'}-{task}-seed{s.seed}-n{episodes}-k{steps}.json"
+        kept = re.fullmatch(r"checkpoint-e(\d+)", path.stem)
+        if kept and not dr and (episodes, steps, s.seed) == (EvalSettings.episodes, RRC_AGENT_STEPS, 0):
+            name = f"eval-e{kept[1]}-official.json"  # a kept epoch's RRC evaluation, as the runs name it
         cache = path.parent / name
         use_cache = (self.runs_dir.resolve() in path.resolve().parents
                      or (not self.quick and path.resolve().parent == PRETRAINED.resolve().parent))
@@ -610,7 +616,11 @@ class Tables:
         spec = None if teacher is None else checkpoint_spec(teacher, "pro", goal_only=True)[1]
         res = {"TEACHER": None if spec is None else self.run(spec, "pro")}
         res.update({m: self.episodes(preset, KT_SEED, "pro") for m, preset in TABLE4_METHODS.items()})
-        return {m: res[m] for m in PAPER["table4"]}
+        out = {m: res[m] for m in PAPER["table4"]}
+        early = self.folder("pro-actor-critic", KT_SEED) / f"checkpoint-e{KT_EQUAL_EPOCH}.pt"
+        if early.is_file():  # ACTOR-CRITIC at the others' budget, beside its last epoch
+            out[f"AC e{KT_EQUAL_EPOCH}"] = self.run(checkpoint_spec(early, "pro")[1], "pro")
+        return out
 
     def scale(self, n):
         """How many episodes a table cell averages, in words."""
@@ -705,10 +715,11 @@ def table3(t: Tables):
 
 def table4(t: Tables):
     """Table 4: Pro-task mean deviations of the KT modes and of the teacher (15 episodes)."""
-    p, res = PAPER["table4"], t.kt_results()
-    rows = {"position dev_dis (m), paper": [f"{v[0]:.3f}" for v in p.values()],
+    res = t.kt_results()
+    p = {m: PAPER["table4"].get(m) for m in res}  # AC e25: no paper number (the paper trains 500 epochs)
+    rows = {"position dev_dis (m), paper": [f"{v[0]:.3f}" if v else "-" for v in p.values()],
             "position dev_dis (m), ours": [_f(_mean(r, "pos_dev_m"), "{:.3f}") for r in res.values()],
-            "orientation dev_angle (deg), paper": [f"{v[1]:.1f}" for v in p.values()],
+            "orientation dev_angle (deg), paper": [f"{v[1]:.1f}" if v else "-" for v in p.values()],
             "orientation dev_angle (deg), ours": [_f(_mean(r, "ori_dev_deg"), "{:.1f}")
                                                   for r in res.values()],
             "RRC 2020 level-4 score, ours": [_f(_mean(r, "rrc2020_score")) for r in res.values()]}
@@ -735,7 +746,7 @@ def table_raw(t: Tables):
             lines.append(_row(j + 1, cells, 6, 0))
         lines += [_row("Avg", [_f(pap[-1]).rjust(14) + _f(np.mean(ours) if ours else None).rjust(9)
                                for pap, ours in cols], 6, 0), ""]
-    res = t.kt_results()
+    res = {m: r for m, r in t.kt_results().items() if m in PAPER["table4"]}  # the paper's five columns
     lines += ["Raw Pro deviations: Pos (m) / Ori (rad) per trajectory, paper | ours:",
               _row("Num", [m + " (paper | ours)" for m in res], 6, 30)]
     for j in range(15):

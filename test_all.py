@@ -207,7 +207,8 @@ evaluate.py
        test_evaluate_compare_curves_two_runs_per_agent_and_trend
   the KT teacher: the one the KT runs used, else the shipped policy, else runs/position-s123
     -> test_evaluate_kt_teacher_is_the_runs_then_shipped_then_position_run
-  Table 4's TEACHER column: evaluated once into a file beside the teacher (pretrained/), then read
+  Table 4's TEACHER column: evaluated once into a file beside the teacher (pretrained/), then read;
+  ACTOR-CRITIC's kept epoch 25 as a sixth column from its eval-e25-official.json (in ..._on_fake_runs)
     -> test_evaluate_table4_teacher_column_is_computed_once_into_a_file_beside_it
   the KT figure: reward panels on one epoch axis; the paper's four claims judged holds / does not /
   within noise over the epochs all four runs have
@@ -3511,6 +3512,20 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     assert rows["orientation dev_angle (deg), paper"] == ["75.8", "98.6", "84.9", "142.2", "126.2"]
     assert rows["orientation dev_angle (deg), ours"] == ["70.0", "71.0", "72.0", "73.0", "126.0"]
     assert "my-teacher" in out[-1] and not any("python train.py" in x for x in out)
+    # ACTOR-CRITIC's kept epoch 25 (its RRC evaluation, eval-e25-official.json): a sixth column
+    early = runs / "pro-actor-critic-s123" / "checkpoint-e25.pt"
+    _evaluate_write_ckpt(early, "pro")
+    sha256 = hashlib.sha256(early.read_bytes()).hexdigest()
+    eps = [{"score": -1.0, "pos_dev_m": 0.0333, "ori_dev_deg": 99.5, "ori_dev_rad": 1.7,
+            "rrc2020_score": -3.0}]
+    (early.parent / "eval-e25-official.json").write_text(json.dumps({"policy_id": {"sha256": sha256},
+                                                                     "episodes": eps}))
+    out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
+    assert out[1].split() == ["ACTOR-CRITIC", "ACTOR", "COLLECT", "SCRATCH", "TEACHER", "AC", "e25"]
+    rows = {line[:40].strip(): line[40:].split() for line in out[2:7]}
+    assert rows["position dev_dis (m), paper"][-1] == "-"
+    assert rows["position dev_dis (m), ours"][-1] == "0.033"
+    assert rows["orientation dev_angle (deg), ours"] == ["70.0", "71.0", "72.0", "73.0", "126.0", "99.5"]
     raw = evaluate.table_raw(evaluate.Tables(runs, progress=False)).splitlines()
     first = next(line for line in raw if line.startswith("1 ") and "/" in line).split()
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
