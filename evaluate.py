@@ -26,7 +26,9 @@ on the official physics; ``--physics fast`` (the training geometry) is labelled 
 Usage (``--help``): ``python evaluate.py [CKPT | --policy zero|random] [--episodes 15 --seed 0 ...]``,
 ``--table 1|2|3|4|raw`` / ``--figure 2|dr|kt`` [--quick] [--train] (from train.py's runs
 ``runs/<preset>[-quick]-s<seed>``, evaluations cached beside each checkpoint), ``--curve RUN``,
-``--paired A.json B.json`` (two evaluations of the same episodes, paired).
+``--paired A.json B.json`` (two evaluations of the same episodes, paired), ``--protocol train``
+(training-type test episodes; with ``--task pro`` orientation and pose success too) and
+``--compare-physics`` (the fast vs the official physics on identical actions).
 """
 
 from __future__ import annotations
