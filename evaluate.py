@@ -76,7 +76,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     rng = np.random.default_rng([seed, 7])
     heuristic = StuckHeuristic() if stuck else None
     obs, _ = e.reset(seed=seed, options={"trajectory": trajectory})
-    segments = GoalSegments(e.unwrapped.settings.success_threshold)
+    segments = GoalSegments(e.unwrapped.settings.success_threshold, e.unwrapped.settings.ori_threshold)
     totals = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
     frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
@@ -118,18 +118,24 @@ class GoalSegments:
 
     counts: segments, segments_reached (the cube position, as observed, within the success radius of
     the segment's goal at its last step) and drops (the cube stops being airborne, info['airborne'],
-    while the active goal is above DROP_GOAL_Z, so the cube was meant to stay up)."""
+    while the active goal is above DROP_GOAL_Z, so the cube was meant to stay up). Pro goals (7-D)
+    also count segments_oriented (orientation within ori_threshold of the goal's at the last step)
+    and segments_posed (both): where a policy loses its points, position or orientation."""
 
-    def __init__(self, radius):
-        self.radius, self.airborne = radius, False
+    def __init__(self, radius, ori_threshold=None):
+        self.radius, self.ori_threshold, self.airborne = radius, ori_threshold, False
         self.counts = {"segments": 0, "segments_reached": 0, "drops": 0}
 
     def step(self, goal, obs, info, last):
         """After one env step: `goal` is the one the action was chosen for, `obs` / `info` the step's."""
         if last or not np.array_equal(obs["desired_goal"], goal):  # the segment of `goal` ends here
             self.counts["segments"] += 1
-            error = np.linalg.norm(obs["achieved_goal"][:3] - goal[:3])
-            self.counts["segments_reached"] += int(error <= self.radius)
+            reached = np.linalg.norm(obs["achieved_goal"][:3] - goal[:3]) <= self.radius
+            self.counts["segments_reached"] += int(reached)
+            if len(goal) == 7:
+                oriented = env.quat_angle(goal[3:], obs["achieved_goal"][3:]) <= self.ori_threshold
+                for k, ok in (("segments_oriented", oriented), ("segments_posed", reached and oriented)):
+                    self.counts[k] = self.counts.get(k, 0) + int(ok)
         airborne = bool(info.get("airborne", 0.0))
         self.counts["drops"] += int(self.airborne and not airborne and goal[2] > DROP_GOAL_Z)
         self.airborne = airborne
@@ -365,6 +371,11 @@ def print_evaluation(results, task, spec, s, quick=False):
         print(f"goal segments ending within {env.EnvSettings().success_threshold * 100:.0f} cm: {reached} of "
               f"{total}; drops (airborne cube down while its goal is up): "
               + ", ".join(str(r["drops"]) for r in results))
+        if all("segments_oriented" in r for r in results):
+            oriented, posed = (sum(r[k] for r in results) for k in ("segments_oriented", "segments_posed"))
+            degrees = math.degrees(env.EnvSettings().ori_threshold)
+            print(f"goal segments ending within {degrees:.0f} deg of the goal's orientation: {oriented} of "
+                  f"{total}; within both: {posed} of {total}")
     if s.stuck:
         print("random steps taken by the stuck heuristic: "
               + ", ".join(str(r["random_steps"]) for r in results))

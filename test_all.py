@@ -199,7 +199,7 @@ evaluate.py
        test_evaluate_paired_pro_screen_orientation_lower_is_better
   --stuck: 7 random actions after 50 steps more than 4 cm off in xy
     -> test_evaluate_stuck_heuristic_takes_7_random_steps_after_50_fails
-  RRC episodes count goal segments that end within 2 cm and drops of a lifted cube
+  RRC episodes count goal segments that end within 2 cm (Pro: and within 22 deg, and both) and drops
     -> test_evaluate_goal_segments_reached_and_drops_hand_counted
   tables and figures beside the paper's; commands for missing runs; --curve
     -> test_evaluate_table_and_figure_on_fake_runs, test_evaluate_table4_on_fake_runs,
@@ -3256,6 +3256,19 @@ def test_evaluate_goal_segments_reached_and_drops_hand_counted():
         seg.step(goals[t], {"desired_goal": nxt[t], "achieved_goal": achieved[t]},
                  {"airborne": float(airborne[t])}, last=t == 5)
     assert seg.counts == {"segments": 2, "segments_reached": 1, "drops": 1}
+    # Pro goals: A ends 1 cm off and rotated 20 deg about z from A's orientation (within 22 deg),
+    # B ends 3 cm off and rotated 30 deg: reached 1, oriented 1, both 1
+    qa, q20 = np.array([0.0, 0, 0, 1]), Rotation.from_euler("z", 20, degrees=True).as_quat()
+    q30 = Rotation.from_euler("z", 30, degrees=True).as_quat()
+    goals7 = [np.r_[g, qa] for g in goals]
+    nxt7 = goals7[1:] + [goals7[-1]]
+    quats = [qa, qa, q20, qa, qa, q30]
+    seg = evaluate.GoalSegments(0.02, 0.384)
+    for t in range(6):
+        seg.step(goals7[t], {"desired_goal": nxt7[t], "achieved_goal": np.r_[achieved[t], quats[t]]},
+                 {"airborne": float(airborne[t])}, last=t == 5)
+    assert seg.counts == {"segments": 2, "segments_reached": 1, "drops": 1, "segments_oriented": 1,
+                          "segments_posed": 1}
 
 
 def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
