@@ -26,7 +26,8 @@ on the official physics; ``--physics fast`` (the training geometry) is labelled 
 Usage (``--help``): ``python evaluate.py [CKPT | --policy zero|random] [--episodes 15 --seed 0 ...]``,
 ``--table 1|2|3|4|raw`` / ``--figure 2|dr|kt`` [--quick] [--train] (from train.py's runs
 ``runs/<preset>[-quick]-s<seed>``, evaluations cached beside each checkpoint), ``--curve RUN``,
-``--paired A.json B.json`` (two evaluations of the same episodes, paired), ``--protocol train``
+``--paired A.json B.json`` (two evaluations of the same episodes, paired; ``A1.json,A2.json`` pools
+several seeds' files), ``--protocol train``
 (training-type test episodes; with ``--task pro`` orientation and pose success too) and
 ``--compare-physics`` (the fast vs the official physics on identical actions).
 """
@@ -989,22 +990,63 @@ PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "si
 """--paired: what must agree for two --json files to hold the same episodes."""
 
 
-def paired(a_path, b_path):
+def paired(a_spec, b_spec):
     """B minus A over the same episodes: for each PAIRED_KEYS measure the mean +- SE of the
     per-episode differences d_i = b_i - a_i (_gap: SE = sd(d) / sqrt(n)), the gap in SE, and on how many
     episodes B is better (lower is better for LOWER_IS_BETTER). Both files are `--json` output of one
-    protocol, task, seed and physics (RRC files: the same goal trajectories too)."""
+    protocol, task, seed and physics (RRC files: the same goal trajectories too). A side may list
+    several files of one policy joined by commas (e.g. the seed-0 and seed-1 screens): the i-th file
+    of A is paired with the i-th of B and their episodes are pooled."""
+    sides = [_paired_side(spec) for spec in (a_spec, b_spec)]
+    if len(sides[0]) != len(sides[1]):
+        raise UsageError(f"{a_spec} lists {len(sides[0])} files and {b_spec} {len(sides[1])}; list as many "
+                         "on each side, the i-th of A holding the same episodes as the i-th of B.")
+    for (a_path, a), (b_path, b) in zip(*sides):
+        _same_episodes(a_path, a, b_path, b)
+    a_eps = [e for _, doc in sides[0] for e in doc["episodes"]]
+    b_eps = [e for _, doc in sides[1] for e in doc["episodes"]]
+    n = len(a_eps)
+    if n < 2:
+        raise UsageError(f"{a_spec} and {b_spec} hold {n} episode each, and a paired SE needs at least 2; "
+                         "evaluate both with --episodes 2 or more.")
+    a = sides[0][0][1]
+    seeds = ("seeds " if len(sides[0]) > 1 else "seed ") + ", ".join(str(doc["seed"]) for _, doc in sides[0])
+    how = f"{a.get('protocol', 'rrc')} protocol, {a['physics']} physics, {seeds}"
+    lines = [f"{side} {spec}: {_named(docs[0][1])}" for side, spec, docs in (("A", a_spec, sides[0]),
+                                                                             ("B", b_spec, sides[1]))]
+    lines.append(f"B minus A, paired over the same {n} episodes ({how}): mean +- SE")
+    for k in PAIRED_KEYS:
+        if k not in a_eps[0] or k not in b_eps[0]:
+            continue
+        d = np.array([y[k] - x[k] for x, y in zip(a_eps, b_eps)], dtype=float)
+        mean, se = _gap(d, 0.0)
+        better = int(np.sum(-d > 0 if k in LOWER_IS_BETTER else d > 0))
+        gap = f"{mean / se:+.1f} SE" if se > 0 else "no spread"
+        lines.append(f"  {k:14s} {mean:+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
+                     f"worse on {int(np.sum(d != 0)) - better})")
+    return "\n".join(lines)
+
+
+def _paired_side(spec):
+    """--paired: the (path, doc) of each comma-joined file of one side, all of one policy."""
     docs = []
-    for path in (a_path, b_path):
+    for path in spec.split(","):
         try:
             doc = json.loads(Path(path).read_text())
         except (OSError, ValueError):
             doc = None
         if not isinstance(doc, dict) or not doc.get("episodes"):
-            raise UsageError(f"{path} is not a readable evaluation; pass two files written by "
+            raise UsageError(f"{path} is not a readable evaluation; pass files written by "
                              "`evaluate.py ... --json FILE`.")
-        docs.append(doc)
-    a, b = docs
+        docs.append((path, doc))
+    if len({_named(doc) for _, doc in docs}) > 1:
+        raise UsageError(f"the files of {spec} evaluate different policies; pool only one policy's files "
+                         "on a side.")
+    return docs
+
+
+def _same_episodes(a_path, a, b_path, b):
+    """--paired: refuse two files whose episodes are not the same (PAIRED_SAME, starts, trajectories)."""
     differ = [k for k in PAIRED_SAME if a.get(k) != b.get(k)]
     if len(a["episodes"]) != len(b["episodes"]):
         differ.append("number of episodes")
@@ -1016,23 +1058,6 @@ def paired(a_path, b_path):
         raise UsageError(f"{a_path} and {b_path} differ in {', '.join(differ)}, so their episodes are not "
                          "the same; evaluate both with the same --protocol, --task, --seed, --physics and "
                          "--episodes.")
-    n = len(a["episodes"])
-    if n < 2:
-        raise UsageError(f"{a_path} and {b_path} hold {n} episode each, and a paired SE needs at least 2; "
-                         "evaluate both with --episodes 2 or more.")
-    how = f"{a.get('protocol', 'rrc')} protocol, {a['physics']} physics, seed {a['seed']}"
-    lines = [f"{side} {path}: {_named(doc)}" for side, path, doc in (("A", a_path, a), ("B", b_path, b))]
-    lines.append(f"B minus A, paired over the same {n} episodes ({how}): mean +- SE")
-    for k in PAIRED_KEYS:
-        if k not in a["episodes"][0] or k not in b["episodes"][0]:
-            continue
-        d = np.array([y[k] - x[k] for x, y in zip(a["episodes"], b["episodes"])], dtype=float)
-        mean, se = _gap(d, 0.0)
-        better = int(np.sum(-d > 0 if k in LOWER_IS_BETTER else d > 0))
-        gap = f"{mean / se:+.1f} SE" if se > 0 else "no spread"
-        lines.append(f"  {k:14s} {mean:+12.4f} +- {se:.4f}  ({gap}; B better on {better} of {n}, "
-                     f"worse on {int(np.sum(d != 0)) - better})")
-    return "\n".join(lines)
 
 
 def _named(doc):
@@ -1172,7 +1197,7 @@ def parse_args(argv=None):
     add("--curve", metavar="RUN", nargs="+", help="draw one run's learning curves (PNG) from its "
         "progress.csv; several runs: their Figure 2 measures side by side (OUT_DIR/curve-RUN1-vs-RUN2.png)")
     add("--paired", metavar=("A.json", "B.json"), nargs=2, help="B minus A over the same episodes "
-        "(two --json files of one protocol, seed and physics): mean +- SE per measure")
+        "(two --json files of one protocol, seed and physics; A1.json,A2.json pools several): mean +- SE")
     add("--compare-physics", action="store_true", help="fast vs official physics: behaviour of a random and "
         f"a scripted push policy on identical actions, --episodes of {COMPARE_STEPS} steps, one JSON line")
     add("--runs-dir", default="runs", help="where the runs live (default runs)")

@@ -3316,6 +3316,35 @@ def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
     assert len(err) == 1 and "at least 2" in err[0] and err[0].endswith(".")
 
 
+def test_evaluate_paired_pools_comma_joined_files_of_two_seeds(tmp_path, capsys):
+    """--paired A0,A1 B0,B1 pairs A0 with B0 and A1 with B1 and pools the episodes: success
+    A0 1,0 / B0 1,1 and A1 0,0 / B1 1,0 give d = 0,+1,+1,0 (mean 0.5, sd sqrt(1/3), SE
+    sqrt(1/3)/2 = 0.2887; better on 2 of 4), over the seeds 0, 1. A side with more files than the
+    other, and a side pooling two policies' files, are refused in one sentence, exit 2."""
+    def doc(success, seed, sha="ab" * 32):
+        eps = [{"success": a, "start": [0.01 * i + seed, 0, 0.0325, 0, 0, 0, 1]}
+               for i, a in enumerate(success)]
+        return {"policy": "p", "task": "position", "protocol": "train", "start": "train", "seed": seed,
+                "physics": "official", "episodes": eps,
+                "policy_id": {"path": "x.pt", "sha256": sha, "epoch": 1, "env_steps": 10}}
+    files = {"a0": doc([1, 0], 0), "a1": doc([0, 0], 1), "b0": doc([1, 1], 0, "cd" * 32),
+             "b1": doc([1, 0], 1, "cd" * 32), "c1": doc([0, 0], 1, "ef" * 32)}
+    for name, d in files.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(d))
+    f = {name: str(tmp_path / f"{name}.json") for name in files}
+    assert evaluate.main(["--paired", f"{f['a0']},{f['a1']}", f"{f['b0']},{f['b1']}"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "paired over the same 4 episodes" in out[2] and "seeds 0, 1" in out[2]
+    row = [line.split() for line in out[3:] if line.split()[0] == "success"][0]
+    assert row[1:4] == ["+0.5000", "+-", f"{math.sqrt(1 / 3) / 2:.4f}"]
+    assert "better on 2 of 4, worse on 0)" in " ".join(row)
+    for a_side, b_side, word in ((f"{f['a0']},{f['a1']}", f["b0"], "as many"),
+                                 (f"{f['a0']},{f['c1']}", f"{f['b0']},{f['b1']}", "different policies")):
+        assert evaluate.main(["--paired", a_side, b_side]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0] and err[0].endswith(".")
+
+
 @pytest.mark.slow
 def test_evaluate_reads_the_checkpoint_once_whatever_happens_to_the_file(tmp_path, monkeypatch):
     """An evaluation on 2 workers whose checkpoint file is replaced by another policy's once the first
