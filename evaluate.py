@@ -27,7 +27,8 @@ Usage (``--help``): ``python evaluate.py [CKPT | --policy zero|random] [--episod
 ``--table 1|2|3|4|raw`` / ``--figure 2|dr|kt`` [--quick] [--train] (from train.py's runs
 ``runs/<preset>[-quick]-s<seed>``, evaluations cached beside each checkpoint), ``--curve RUN``,
 ``--paired A.json B.json`` (two evaluations of the same episodes, paired; ``A1.json,A2.json`` pools
-several seeds' files), ``--protocol train``
+several seeds' files), ``--segments A.json [B.json]`` (where an evaluation loses its points, goal
+segment by goal segment), ``--protocol train``
 (training-type test episodes; with ``--task pro`` orientation and pose success too) and
 ``--compare-physics`` (the fast vs the official physics on identical actions).
 """
@@ -77,7 +78,8 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     rng = np.random.default_rng([seed, 7])
     heuristic = StuckHeuristic() if stuck else None
     obs, _ = e.reset(seed=seed, options={"trajectory": trajectory})
-    segments = GoalSegments(e.unwrapped.settings.success_threshold, e.unwrapped.settings.ori_threshold)
+    settings = e.unwrapped.settings
+    segments = GoalSegments(settings.success_threshold, settings.ori_threshold, settings.step_size)
     totals = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
     frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
@@ -100,9 +102,10 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
             on_steps(1)
         if terminated or truncated:
             break
-    n = e.unwrapped.settings.step_size * steps  # simulator steps
+    n = settings.step_size * steps  # simulator steps
     e.close()
-    out = {"score": totals["rrc_score"], "steps": steps, "random_steps": random_steps, **segments.counts}
+    out = {"score": totals["rrc_score"], "steps": steps, "random_steps": random_steps, **segments.counts,
+           "by_segment": segments.by_segment}
     if task == "pro":
         out.update(rrc2020_score=totals["rrc2020_score"], pos_dev_m=totals["pos_dev"] / n,
                    ori_dev_rad=totals["ori_dev"] / n, ori_dev_deg=math.degrees(totals["ori_dev"] / n))
@@ -112,6 +115,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
 
 
 DROP_GOAL_Z = env.CUBE_WIDTH / 2 + 0.02  # m: above this goal height a cube coming down is a drop
+SEGMENT_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev", "sim_steps")  # GoalSegments sums these
 
 
 class GoalSegments:
@@ -121,22 +125,37 @@ class GoalSegments:
     the segment's goal at its last step) and drops (the cube stops being airborne, info['airborne'],
     while the active goal is above DROP_GOAL_Z, so the cube was meant to stay up). Pro goals (7-D)
     also count segments_oriented (orientation within ori_threshold of the goal's at the last step)
-    and segments_posed (both): where a policy loses its points, position or orientation."""
+    and segments_posed (both): where a policy loses its points, position or orientation.
+    by_segment: one record per segment, in order: sim_steps, goal_z, score (sum of info's rrc_score
+    over the segment), reached; Pro also oriented, rrc2020_score (its sum) and the segment's own
+    Table 4 means over its simulator steps, pos_dev_m and ori_dev_deg (``evaluate.py --segments``)."""
 
-    def __init__(self, radius, ori_threshold=None):
-        self.radius, self.ori_threshold, self.airborne = radius, ori_threshold, False
+    def __init__(self, radius, ori_threshold=None, step_size=1):
+        self.radius, self.ori_threshold, self.step_size = radius, ori_threshold, step_size
+        self.airborne = False
         self.counts = {"segments": 0, "segments_reached": 0, "drops": 0}
+        self.by_segment, self._sums = [], dict.fromkeys(SEGMENT_SUMS, 0.0)
 
     def step(self, goal, obs, info, last):
         """After one env step: `goal` is the one the action was chosen for, `obs` / `info` the step's."""
+        self._sums = {k: v + float(info.get(k, 0.0)) for k, v in self._sums.items()}
+        self._sums["sim_steps"] += self.step_size
         if last or not np.array_equal(obs["desired_goal"], goal):  # the segment of `goal` ends here
             self.counts["segments"] += 1
             reached = np.linalg.norm(obs["achieved_goal"][:3] - goal[:3]) <= self.radius
             self.counts["segments_reached"] += int(reached)
+            n = self._sums["sim_steps"]
+            record = {"sim_steps": int(n), "goal_z": float(goal[2]), "score": self._sums["rrc_score"],
+                      "reached": int(reached)}
             if len(goal) == 7:
                 oriented = env.quat_angle(goal[3:], obs["achieved_goal"][3:]) <= self.ori_threshold
                 for k, ok in (("segments_oriented", oriented), ("segments_posed", reached and oriented)):
                     self.counts[k] = self.counts.get(k, 0) + int(ok)
+                record.update(oriented=int(oriented), rrc2020_score=self._sums["rrc2020_score"],
+                              pos_dev_m=self._sums["pos_dev"] / n,
+                              ori_dev_deg=math.degrees(self._sums["ori_dev"] / n))
+            self.by_segment.append(record)
+            self._sums = dict.fromkeys(SEGMENT_SUMS, 0.0)
         airborne = bool(info.get("airborne", 0.0))
         self.counts["drops"] += int(self.airborne and not airborne and goal[2] > DROP_GOAL_Z)
         self.airborne = airborne
@@ -629,12 +648,23 @@ class Tables:
         teacher = self.teacher()  # first: the KT runs need the teacher
         spec = None if teacher is None else checkpoint_spec(teacher, "pro", goal_only=True)[1]
         res = {"TEACHER": None if spec is None else self.run(spec, "pro")}
-        res.update({m: self.episodes(preset, KT_SEED, "pro") for m, preset in TABLE4_METHODS.items()})
+        res.update({m: self.kt_episodes(preset) for m, preset in TABLE4_METHODS.items()})
         out = {m: res[m] for m in PAPER["table4"]}
         early = self.folder("pro-actor-critic", KT_SEED) / f"checkpoint-e{KT_EQUAL_EPOCH}.pt"
         if early.is_file():  # ACTOR-CRITIC at the others' budget, beside its last epoch
             out[f"AC e{KT_EQUAL_EPOCH}"] = self.run(checkpoint_spec(early, "pro")[1], "pro")
         return out
+
+    def kt_episodes(self, preset):
+        """A KT run's Pro episodes, None if it is missing: of the kept checkpoint-e<N>.pt of its
+        checkpoint.pt's epoch N where one exists (the slim copy of the same weights whose sitting
+        wrote eval-e<N>-official.json), else of checkpoint.pt."""
+        path = self.need(preset, KT_SEED, "checkpoint.pt")
+        if path is None:
+            return None
+        spec = checkpoint_spec(path, "pro")[1]
+        kept = path.with_name(f"checkpoint-e{spec[4]['epoch']}.pt")
+        return self.run(checkpoint_spec(kept, "pro")[1] if kept.is_file() else spec, "pro")
 
     def scale(self, n):
         """How many episodes a table cell averages, in words."""
@@ -1069,6 +1099,84 @@ def _named(doc):
             f"{i.get('env_steps') or 0:,} env steps)")
 
 
+def _segment_records(path):
+    """--segments: the RRC evaluation file at `path` and its episodes' by_segment records."""
+    (_, doc), = _paired_side(path)
+    if doc.get("protocol", "rrc") != "rrc" or not all("by_segment" in e for e in doc["episodes"]):
+        raise UsageError(f"{path} holds no goal-segment records (a --protocol train file, or written before "
+                         "they were recorded); write one with `evaluate.py CKPT --json FILE`.")
+    if len({len(e["by_segment"]) for e in doc["episodes"]}) > 1:
+        raise UsageError(f"the episodes of {path} have different numbers of goal segments (some ended "
+                         "early); --segments needs full episodes.")
+    return doc, [e["by_segment"] for e in doc["episodes"]]
+
+
+def _segment_measures(records):
+    """{measure: array (episodes, segments)} of one file: dev_dis, dev_angle, within radius / threshold,
+    and the RRC 2020 level-4 score split into its position part -sum_t c^t / 2 and its orientation part
+    -sum_t angle^t / (2 pi) (the split of env.py's rrc2020_score; Pro files only), else the score."""
+    def col(key):
+        return np.array([[seg[key] for seg in episode] for episode in records], dtype=float)
+    if "ori_dev_deg" not in records[0][0]:
+        return {"reached": col("reached"), "score": col("score")}
+    ori_points = -np.radians(col("ori_dev_deg")) * col("sim_steps") / (2 * np.pi)
+    return {"dev_dis": col("pos_dev_m"), "dev_angle": col("ori_dev_deg"), "reached": col("reached"),
+            "oriented": col("oriented"), "pos_points": col("rrc2020_score") - ori_points,
+            "ori_points": ori_points}
+
+
+SEGMENT_FORMATS = {"dev_dis": "{:.4f}", "dev_angle": "{:.1f}", "reached": "{:.2f}", "oriented": "{:.2f}",
+                   "pos_points": "{:,.0f}", "ori_points": "{:,.0f}", "score": "{:,.0f}"}
+"""--segments: the columns and how their means print (reached / oriented: a share of the episodes;
+one file's table counts them instead)."""
+SEGMENT_COUNTS = ("reached", "oriented")
+
+
+def segments(a_path, b_path=None):
+    """Where a policy loses its points, goal segment by goal segment: segment i is goal g_i of the
+    RRC trajectory, held from t_i to t_{i+1}. For each, over the file's episodes: the mean goal height,
+    the segment's own dev_dis (m) and dev_angle (deg) (its Table 4 means), in how many episodes it ends
+    within the success radius (reached) and the orientation threshold (oriented), and the mean RRC
+    2020 level-4 points it loses to position and to orientation (_segment_measures; position files:
+    reached and the RRC 2021 score). With B: B minus A per segment, paired over the same episodes."""
+    a, rec_a = _segment_records(a_path)
+    m_a, z = _segment_measures(rec_a), np.array([[s["goal_z"] for s in e] for e in rec_a])
+    t0 = np.cumsum([0] + [s["sim_steps"] for s in rec_a[0]])[:-1]
+    keys, n = list(m_a), len(rec_a)
+    head = f"{'seg':>3} {'t_start':>8} {'goal z (cm)':>11} " + " ".join(f"{k:>11}" for k in keys)
+    lines = [f"Goal segments of {a_path}: {_named(a)}, {n} episodes; reached / oriented: episodes out of "
+             f"{n}, the others: means", head]
+    for i in range(len(t0)):
+        cells = [f"{m_a[k][:, i].sum():.0f}" if k in SEGMENT_COUNTS else SEGMENT_FORMATS[k].format(
+            m_a[k][:, i].mean()) for k in keys]
+        lines.append(f"{i:>3} {t0[i]:>8,} {100 * z[:, i].mean():>11.1f} "
+                     + " ".join(f"{c:>11}" for c in cells))
+    totals = [SEGMENT_FORMATS[k].format(m_a[k].sum(axis=1).mean()) if k.endswith(("points", "score")) else ""
+              for k in keys]
+    lines.append(f"{'all':>3} {'':>8} {'':>11} " + " ".join(f"{c:>11}" for c in totals))
+    if b_path is None:
+        return "\n".join(lines)
+    b, rec_b = _segment_records(b_path)
+    _same_episodes(a_path, a, b_path, b)
+    m_b = _segment_measures(rec_b)
+    if m_a.keys() != m_b.keys() or m_a[keys[0]].shape != m_b[keys[0]].shape:
+        raise UsageError(f"{a_path} and {b_path} hold different goal segments; pair files of one task.")
+    lines += ["", f"B {b_path}: {_named(b)}",
+              "B minus A per segment, paired over the same episodes: mean +- SE",
+              f"{'seg':>3} " + " ".join(f"{k:>21}" for k in keys)]
+    for i in [*range(len(t0)), None]:  # None: the whole episode (sums over its segments)
+        cells = [_segment_diff(m_a[k], m_b[k], i, SEGMENT_FORMATS[k])
+                 if i is not None or k.endswith(("points", "score")) else "" for k in keys]
+        lines.append(f"{'all' if i is None else i:>3} " + " ".join(f"{c:>21}" for c in cells))
+    return "\n".join(lines)
+
+
+def _segment_diff(a, b, i, fmt):
+    """--segments A B: 'mean +- SE' of b - a over the episodes at segment i (None: the episode sums)."""
+    mean, se = _gap(b.sum(axis=1), a.sum(axis=1)) if i is None else _gap(b[:, i], a[:, i])
+    return f"{fmt.format(mean)} +- {fmt.format(se)}"
+
+
 # == Same behaviour, fast vs official physics (evaluate.py --compare-physics) =================
 
 COMPARE_POLICIES = ("random", "push")
@@ -1198,6 +1306,8 @@ def parse_args(argv=None):
         "progress.csv; several runs: their Figure 2 measures side by side (OUT_DIR/curve-RUN1-vs-RUN2.png)")
     add("--paired", metavar=("A.json", "B.json"), nargs=2, help="B minus A over the same episodes "
         "(two --json files of one protocol, seed and physics; A1.json,A2.json pools several): mean +- SE")
+    add("--segments", metavar="A.json", nargs="+", help="where an RRC evaluation (a --json file) loses its "
+        "points, goal segment by goal segment; with B.json: B minus A per segment, paired")
     add("--compare-physics", action="store_true", help="fast vs official physics: behaviour of a random and "
         f"a scripted push policy on identical actions, --episodes of {COMPARE_STEPS} steps, one JSON line")
     add("--runs-dir", default="runs", help="where the runs live (default runs)")
@@ -1212,6 +1322,10 @@ def main(argv=None):
     try:
         if args.paired:
             print(paired(*args.paired))
+        elif args.segments:
+            if len(args.segments) > 2:
+                raise UsageError("--segments takes one file, or two to pair (A.json B.json).")
+            print(segments(*args.segments))
         elif args.compare_physics:
             print(json.dumps(compare_physics(args.episodes, seed=args.seed)))
         elif args.curve and len(args.curve) > 1:

@@ -2925,8 +2925,11 @@ def test_train_bad_flag_exits_2_without_traceback(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("train.py: error:") and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune", "keep"])
+@pytest.mark.parametrize("kind", ["flag", "init_from", "resume", "resume_dir", "teacher", "dr_tune", "keep",
+                                  "keep_late"])
 def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
+    """Each user error ends in one 'train.py: error:' line, exit 2, before a run starts; keep_late:
+    --keep-epochs 25 with --epochs 25 (epochs 0-24) would never be kept."""
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint at all")
     folder = tmp_path / "badrun"
@@ -2936,7 +2939,8 @@ def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
     args = {"flag": ["--no-such-flag"], "init_from": ["--init-from", str(bad)],
             "resume": ["--resume", str(folder)], "resume_dir": ["--resume", str(tmp_path / "none")],
             "teacher": ["--task", "pro", "--kt", "actor", "--teacher", str(bad)],
-            "dr_tune": ["--preset", "dr-tune"], "keep": ["--keep-epochs", "61,7b"]}[kind]
+            "dr_tune": ["--preset", "dr-tune"], "keep": ["--keep-epochs", "61,7b"],
+            "keep_late": ["--epochs", "25", "--keep-epochs", "10,25"]}[kind]
     try:
         code = train.main(["--run-dir", str(tmp_path), *args])
     except SystemExit as e:  # argparse's own errors exit from inside parse_args
@@ -2944,7 +2948,9 @@ def test_train_usage_errors_exit_2(tmp_path, capsys, kind):
     assert code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("train.py: error:"), lines
+    assert kind != "keep_late" or "--keep-epochs 25 is past the last epoch, 24" in lines[0]
     assert not any(p.name.startswith("dr-tune") for p in tmp_path.iterdir())  # no run was started
+    assert kind != "keep_late" or {p.name for p in tmp_path.iterdir()} == {"bad.pt", "badrun"}
 
 
 @pytest.mark.slow
@@ -3263,12 +3269,64 @@ def test_evaluate_goal_segments_reached_and_drops_hand_counted():
     goals7 = [np.r_[g, qa] for g in goals]
     nxt7 = goals7[1:] + [goals7[-1]]
     quats = [qa, qa, q20, qa, qa, q30]
-    seg = evaluate.GoalSegments(0.02, 0.384)
+    seg = evaluate.GoalSegments(0.02, 0.384, step_size=50)
+    # per-step info sums (over an agent step's 50 simulator steps): rrc_score -1..-6, rrc2020 -10..-60,
+    # pos_dev 1..6 m, ori_dev 0.1..0.6 rad; segment A sums steps 0-2, B steps 3-5
     for t in range(6):
+        info = {"airborne": float(airborne[t]), "rrc_score": -(t + 1.0), "rrc2020_score": -10.0 * (t + 1),
+                "pos_dev": t + 1.0, "ori_dev": 0.1 * (t + 1)}
         seg.step(goals7[t], {"desired_goal": nxt7[t], "achieved_goal": np.r_[achieved[t], quats[t]]},
-                 {"airborne": float(airborne[t])}, last=t == 5)
+                 info, last=t == 5)
     assert seg.counts == {"segments": 2, "segments_reached": 1, "drops": 1, "segments_oriented": 1,
                           "segments_posed": 1}
+    (sa, sb) = seg.by_segment
+    assert sa["sim_steps"] == sb["sim_steps"] == 150 and (sa["goal_z"], sb["goal_z"]) == (0.08, 0.0325)
+    assert (sa["reached"], sa["oriented"], sb["reached"], sb["oriented"]) == (1, 1, 0, 0)
+    assert (sa["score"], sb["score"]) == (-6.0, -15.0)
+    assert (sa["rrc2020_score"], sb["rrc2020_score"]) == (-60, -150)
+    assert sa["pos_dev_m"] == pytest.approx(6 / 150) and sb["pos_dev_m"] == pytest.approx(15 / 150)
+    assert sa["ori_dev_deg"] == pytest.approx(math.degrees(0.6 / 150))
+    assert sb["ori_dev_deg"] == pytest.approx(math.degrees(1.5 / 150))
+
+
+def test_evaluate_segments_by_hand(tmp_path, capsys):
+    """--segments on hand-made Pro files of 2 episodes x 2 goal segments (1,000 simulator steps each).
+    Orientation points = -dev_angle / 360 * steps (-angle/(2 pi) per step): A's dev_angle 90, 180 /
+    90, 36 deg gives -250, -500 / -250, -100; position points = rrc2020_score minus them: A's rrc2020
+    -300, -600 / -400, -100 gives -50, -100 / -150, 0. B's dev_angle 72, 180 / 36, 36 (orientation
+    points -200, -500 / -100, -100) with the same rrc2020: B minus A at segment 0 = +50, +150 (mean
+    +100, SE 50), segment 1 = 0, 0; position points B minus A at segment 0 = -50, -150. A file without
+    segment records and three files are refused in one sentence, exit 2."""
+    def doc(angles, rrc2020, reached):
+        eps = [{"trajectory": [[0, [0, 0, 0.05]], [1000, [0, 0, 0.07]]], "by_segment": [
+            {"sim_steps": 1000, "goal_z": z, "score": -1.0, "reached": r, "oriented": 0, "rrc2020_score": s,
+             "pos_dev_m": 0.01, "ori_dev_deg": a} for z, a, s, r in zip((0.05, 0.07), ang, rrc, rea)]}
+            for ang, rrc, rea in zip(angles, rrc2020, reached)]
+        return {"policy": "p", "task": "pro", "seed": 0, "physics": "official", "episodes": eps}
+    a = doc([[90, 180], [90, 36]], [[-300, -600], [-400, -100]], [[1, 0], [1, 1]])
+    b = doc([[72, 180], [36, 36]], [[-300, -600], [-400, -100]], [[0, 0], [1, 1]])
+    old = {**a, "episodes": [{k: v for k, v in e.items() if k != "by_segment"} for e in a["episodes"]]}
+    for name, d in (("a.json", a), ("b.json", b), ("old.json", old)):
+        (tmp_path / name).write_text(json.dumps(d))
+    assert evaluate.main(["--segments", str(tmp_path / "a.json")]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    assert rows[1] == ["seg", "t_start", "goal", "z", "(cm)", "dev_dis", "dev_angle", "reached", "oriented",
+                       "pos_points", "ori_points"]
+    assert rows[2] == ["0", "0", "5.0", "0.0100", "90.0", "2", "0", "-100", "-250"]
+    assert rows[3] == ["1", "1,000", "7.0", "0.0100", "108.0", "1", "0", "-50", "-300"]
+    assert rows[4] == ["all", "-150", "-550"]  # the episode sums' means
+    assert evaluate.main(["--segments", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    assert rows[9][0] == "0" and rows[9][4:7] == ["-36.0", "+-", "18.0"]  # dev_angle: -18, -54
+    assert rows[9][7:10] == ["-0.50", "+-", "0.50"]  # reached: -1, 0
+    assert rows[9][13:19] == ["-100", "+-", "50", "100", "+-", "50"]  # pos_points, ori_points
+    assert rows[10][13:19] == ["0", "+-", "0", "0", "+-", "0"]
+    assert rows[11] == ["all", "-100", "+-", "50", "100", "+-", "50"]
+    for args, word in (([str(tmp_path / "old.json")], "segment records"),
+                       ([str(tmp_path / "a.json")] * 3, "one file")):
+        assert evaluate.main(["--segments", *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and word in err[0] and err[0].endswith(".")
 
 
 def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
@@ -3573,6 +3631,16 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
                      "0.0300/3.0000", "0.1654/2.5957", "0.0400/4.0000", "0.0215/2.0159", "0.0241/2.2000"]
     assert any("--preset dr-scratch --seed 0" in x for x in raw)
+    # a kept copy of checkpoint.pt's own epoch (0 here; its sitting's eval-e0-official.json) is the
+    # file the run's column reads; checkpoint.pt's own cache is then left unread
+    last = runs / "pro-actor-s123" / "checkpoint-e0.pt"
+    _evaluate_write_ckpt(last, "pro")
+    sha256 = hashlib.sha256(last.read_bytes()).hexdigest()
+    doc = {"policy_id": {"sha256": sha256}, "episodes": [{**eps[0], "ori_dev_deg": 88.8}]}
+    (last.parent / "eval-e0-official.json").write_text(json.dumps(doc))
+    out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
+    rows = {line[:40].strip(): line[40:].split() for line in out[2:7]}
+    assert rows["orientation dev_angle (deg), ours"] == ["70.0", "88.8", "72.0", "73.0", "126.0", "99.5"]
 
 
 def test_evaluate_table4_teacher_column_is_computed_once_into_a_file_beside_it(tmp_path, monkeypatch):

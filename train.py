@@ -950,6 +950,11 @@ def parse_config(argv=None):
     if cfg.kt and cfg.kt != "scratch" and not cfg.teacher and cfg.quick and SHIPPED_TEACHER.is_file():
         cfg.teacher = str(SHIPPED_TEACHER)  # the KT quick presets default to the shipped policy
     check_config(cfg)
+    late = sorted(e for e in kept_epochs(cfg) if e >= cfg.epochs)
+    if late and "resume" not in given:  # a resumed run keeps what it was started with
+        raise UsageError(f"--keep-epochs {','.join(map(str, late))} is past the last epoch, {cfg.epochs - 1} "
+                         f"(epochs count from 0, so --epochs {cfg.epochs} ends there); keep epochs below "
+                         "--epochs, or raise --epochs.")
     return cfg
 
 
