@@ -181,7 +181,8 @@ class Config:
     kt_teacher_deterministic_p: float = arg(0.05, "KT COLLECT: probability that a teacher episode is acted "
                                                   "without exploration noise (reference 0.05; 1: every one)")
     keep_epochs: str = arg("", "also keep checkpoint.pt as checkpoint-e<EPOCH>.pt at these epochs (comma-"
-                               "separated, e.g. 61,76,99,120), for screens later; '': none")
+                               "separated, e.g. 61,76,99,120; epochs count from 0, so each is below "
+                               "--epochs), for screens later; '': none")
     hours: float | None = arg(None, "stop cleanly (after an epoch, checkpoint and buffers saved) before H "
                                     "hours have passed")
     deadline: str | None = arg(None, "stop cleanly before this local time HH:MM (the next one to come)")
