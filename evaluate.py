@@ -1130,6 +1130,7 @@ SEGMENT_FORMATS = {"dev_dis": "{:.4f}", "dev_angle": "{:.1f}", "reached": "{:.2f
 """--segments: the columns and how their means print (reached / oriented: a share of the episodes;
 one file's table counts them instead)."""
 SEGMENT_COUNTS = ("reached", "oriented")
+SEGMENT_TOTALS = ("pos_points", "ori_points", "score")  # --segments: also summed over the whole episode
 
 
 def segments(a_path, b_path=None):
@@ -1151,7 +1152,7 @@ def segments(a_path, b_path=None):
             m_a[k][:, i].mean()) for k in keys]
         lines.append(f"{i:>3} {t0[i]:>8,} {100 * z[:, i].mean():>11.1f} "
                      + " ".join(f"{c:>11}" for c in cells))
-    totals = [SEGMENT_FORMATS[k].format(m_a[k].sum(axis=1).mean()) if k.endswith(("points", "score")) else ""
+    totals = [SEGMENT_FORMATS[k].format(m_a[k].sum(axis=1).mean()) if k in SEGMENT_TOTALS else ""
               for k in keys]
     lines.append(f"{'all':>3} {'':>8} {'':>11} " + " ".join(f"{c:>11}" for c in totals))
     if b_path is None:
@@ -1166,7 +1167,7 @@ def segments(a_path, b_path=None):
               f"{'seg':>3} " + " ".join(f"{k:>21}" for k in keys)]
     for i in [*range(len(t0)), None]:  # None: the whole episode (sums over its segments)
         cells = [_segment_diff(m_a[k], m_b[k], i, SEGMENT_FORMATS[k])
-                 if i is not None or k.endswith(("points", "score")) else "" for k in keys]
+                 if i is not None or k in SEGMENT_TOTALS else "" for k in keys]
         lines.append(f"{'all' if i is None else i:>3} " + " ".join(f"{c:>21}" for c in cells))
     return "\n".join(lines)
 
