@@ -80,7 +80,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     obs, _ = e.reset(seed=seed, options={"trajectory": trajectory})
     settings = e.unwrapped.settings
     segments = GoalSegments(settings.success_threshold, settings.ori_threshold, settings.step_size)
-    totals = {"rrc_score": 0.0, "rrc2020_score": 0.0, "pos_dev": 0.0, "ori_dev": 0.0}
+    totals = dict.fromkeys(INFO_SUMS, 0.0)
     frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
         if k < render_steps and k % env.VIDEO_EVERY == 0:
@@ -115,7 +115,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
 
 
 DROP_GOAL_Z = env.CUBE_WIDTH / 2 + 0.02  # m: above this goal height a cube coming down is a drop
-SEGMENT_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev", "sim_steps")  # GoalSegments sums these
+INFO_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev")  # info terms summed per episode and segment
 
 
 class GoalSegments:
@@ -134,18 +134,18 @@ class GoalSegments:
         self.radius, self.ori_threshold, self.step_size = radius, ori_threshold, step_size
         self.airborne = False
         self.counts = {"segments": 0, "segments_reached": 0, "drops": 0}
-        self.by_segment, self._sums = [], dict.fromkeys(SEGMENT_SUMS, 0.0)
+        self.by_segment, self._sums, self._actions = [], dict.fromkeys(INFO_SUMS, 0.0), 0
 
     def step(self, goal, obs, info, last):
         """After one env step: `goal` is the one the action was chosen for, `obs` / `info` the step's."""
         self._sums = {k: v + float(info.get(k, 0.0)) for k, v in self._sums.items()}
-        self._sums["sim_steps"] += self.step_size
+        self._actions += 1
         if last or not np.array_equal(obs["desired_goal"], goal):  # the segment of `goal` ends here
             self.counts["segments"] += 1
             reached = np.linalg.norm(obs["achieved_goal"][:3] - goal[:3]) <= self.radius
             self.counts["segments_reached"] += int(reached)
-            n = self._sums["sim_steps"]
-            record = {"sim_steps": int(n), "goal_z": float(goal[2]), "score": self._sums["rrc_score"],
+            n = self._actions * self.step_size  # the segment's simulator steps
+            record = {"sim_steps": n, "goal_z": float(goal[2]), "score": self._sums["rrc_score"],
                       "reached": int(reached)}
             if len(goal) == 7:
                 oriented = env.quat_angle(goal[3:], obs["achieved_goal"][3:]) <= self.ori_threshold
@@ -155,7 +155,7 @@ class GoalSegments:
                               pos_dev_m=self._sums["pos_dev"] / n,
                               ori_dev_deg=math.degrees(self._sums["ori_dev"] / n))
             self.by_segment.append(record)
-            self._sums = dict.fromkeys(SEGMENT_SUMS, 0.0)
+            self._sums, self._actions = dict.fromkeys(INFO_SUMS, 0.0), 0
         airborne = bool(info.get("airborne", 0.0))
         self.counts["drops"] += int(self.airborne and not airborne and goal[2] > DROP_GOAL_Z)
         self.airborne = airborne
