@@ -80,7 +80,6 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
     obs, _ = e.reset(seed=seed, options={"trajectory": trajectory})
     settings = e.unwrapped.settings
     segments = GoalSegments(settings.success_threshold, settings.ori_threshold, settings.step_size)
-    totals = dict.fromkeys(INFO_SUMS, 0.0)
     frames, random_steps, steps = [], 0, 0
     for k in range(agent_steps):
         if k < render_steps and k % env.VIDEO_EVERY == 0:
@@ -94,15 +93,13 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
         obs, _, terminated, truncated, info = e.step(action)
         steps += 1
         segments.step(goal, obs, info, last=k == agent_steps - 1 or terminated or truncated)
-        for key in totals:
-            totals[key] += float(info.get(key, 0.0))
         if heuristic is not None:
             heuristic.update(info["xy_error"])
         if on_steps is not None:
             on_steps(1)
         if terminated or truncated:
             break
-    n = settings.step_size * steps  # simulator steps
+    n, totals = settings.step_size * steps, segments.totals  # simulator steps; the episode's sums
     e.close()
     out = {"score": totals["rrc_score"], "steps": steps, "random_steps": random_steps, **segments.counts,
            "by_segment": segments.by_segment}
@@ -115,7 +112,7 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
 
 
 DROP_GOAL_Z = env.CUBE_WIDTH / 2 + 0.02  # m: above this goal height a cube coming down is a drop
-INFO_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev")  # info terms summed per episode and segment
+INFO_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev")  # info terms summed per segment and episode
 
 
 class GoalSegments:
@@ -128,17 +125,22 @@ class GoalSegments:
     and segments_posed (both): where a policy loses its points, position or orientation.
     by_segment: one record per segment, in order: sim_steps, goal_z, score (sum of info's rrc_score
     over the segment), reached; Pro also oriented, rrc2020_score (its sum) and the segment's own
-    Table 4 means over its simulator steps, pos_dev_m and ori_dev_deg (``evaluate.py --segments``)."""
+    Table 4 means over its simulator steps, pos_dev_m and ori_dev_deg (``evaluate.py --segments``).
+    totals: the INFO_SUMS terms summed over the whole episode (run_episode's score and Table 4 means)."""
 
     def __init__(self, radius, ori_threshold=None, step_size=1):
         self.radius, self.ori_threshold, self.step_size = radius, ori_threshold, step_size
         self.airborne = False
         self.counts = {"segments": 0, "segments_reached": 0, "drops": 0}
         self.by_segment, self._sums, self._actions = [], dict.fromkeys(INFO_SUMS, 0.0), 0
+        self.totals = dict.fromkeys(INFO_SUMS, 0.0)
 
     def step(self, goal, obs, info, last):
         """After one env step: `goal` is the one the action was chosen for, `obs` / `info` the step's."""
-        self._sums = {k: v + float(info.get(k, 0.0)) for k, v in self._sums.items()}
+        for k in INFO_SUMS:
+            x = float(info.get(k, 0.0))
+            self._sums[k] += x
+            self.totals[k] += x
         self._actions += 1
         if last or not np.array_equal(obs["desired_goal"], goal):  # the segment of `goal` ends here
             self.counts["segments"] += 1

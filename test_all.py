@@ -3287,6 +3287,9 @@ def test_evaluate_goal_segments_reached_and_drops_hand_counted():
     assert sa["pos_dev_m"] == pytest.approx(6 / 150) and sb["pos_dev_m"] == pytest.approx(15 / 150)
     assert sa["ori_dev_deg"] == pytest.approx(math.degrees(0.6 / 150))
     assert sb["ori_dev_deg"] == pytest.approx(math.degrees(1.5 / 150))
+    # the episode's sums (run_episode's score and Table 4 means): steps 0-5 by hand
+    assert seg.totals == pytest.approx({"rrc_score": -21.0, "rrc2020_score": -210.0, "pos_dev": 21.0,
+                                        "ori_dev": 2.1})
 
 
 def test_evaluate_segments_by_hand(tmp_path, capsys):
