@@ -126,7 +126,7 @@ _RPF_DIR = _package_dir("robot_properties_fingers")
 _TS_DIR = _package_dir("trifinger_simulation")
 FINGER_URDF = str(_RPF_DIR / "urdf" / "pro" / "trifingerpro.urdf")
 CONTAINMENT_STL = str(_RPF_DIR / "meshes" / "object_containment_sim.stl")
-CUBE_URDF = str(_TS_DIR / "data" / "cube_v2" / "cube_v2.urdf")
+CUBE_URDF = str(_TS_DIR / "data" / "cube_v2" / "cube_v2.urdf")  # its cube_v2.obj and texture colour the faces
 
 TASKS = ("position", "pro")
 REWARDS = ("paper", "xyz_z", "sparse", "dis")
@@ -201,7 +201,11 @@ RENDER_VIEWS = {  # camera target (m), distance (m), yaw, pitch, vertical field 
     "side": ((0.0, 0.0, 0.06), 0.45, 30.0, -8.0, 40.0),  # at table height: how high the cube is
 }
 CAPTION_HEIGHT = 32  # px: 240 + 32 = 17 x 16, the macro block of imageio's MP4 writer
+CAPTION_RGB, POSED_RGB = (235, 235, 235), (120, 240, 120)  # caption text; green while the pose is reached
+POSE_REACHED = "POSE REACHED"  # Pro caption: position within 2 cm and orientation within 22 deg
 MARKER_EDGE = 0.002  # m: thickness of the goal's wire cube (a solid marker would hide the cube)
+MARKER_PATCH = 0.6  # Pro marker: a square of the cube face's colour on each face, this share of its width,
+MARKER_PATCH_DEPTH = 0.001  # m thick, just inside the face: a cube at its goal pose covers it
 VIDEO_EVERY = 2  # agent steps per video frame
 VIDEO_FPS = 1000 // STEP_SIZE // VIDEO_EVERY  # 10 frames per second of episode time (20 Hz control)
 VIDEO_SUFFIXES = (".gif", ".mp4", ".png")  # save_video: an animation, or a still of STILL_FRAMES frames
@@ -295,23 +299,45 @@ for _task, _gym_id in GYM_IDS.items():
 # --------------------------------------------------------------------------------------------------
 
 
+def _unit_pair(q_goal, q_actual):
+    """conj(q_goal) and q_actual, both normalised, as (x, y, z, w) component tuples (quaternions xyzw)."""
+    g = np.asarray(q_goal, dtype=np.float64)
+    a = np.asarray(q_actual, dtype=np.float64)
+    g = g / np.sqrt(np.sum(g * g, axis=-1, keepdims=True))
+    a = a / np.sqrt(np.sum(a * a, axis=-1, keepdims=True))
+    return (-g[..., 0], -g[..., 1], -g[..., 2], g[..., 3]), (a[..., 0], a[..., 1], a[..., 2], a[..., 3])
+
+
+def _quat_mul(p, q):
+    """Hamilton product p (x) q of (x, y, z, w) component tuples."""
+    (px, py, pz, pw), (qx, qy, qz, qw) = p, q
+    return (pw * qx + qw * px + py * qz - pz * qy, pw * qy + qw * py + pz * qx - px * qz,
+            pw * qz + qw * pz + px * qy - py * qx, pw * qw - px * qx - py * qy - pz * qz)
+
+
 def quat_angle(q_goal, q_actual):
     """Angle (rad, in [0, pi]) of the relative rotation q_goal^-1 * q_actual (quaternions xyzw).
 
     angle = 2 atan2(||v||, |w|) with (v, w) = conj(q_goal) (x) q_actual, both normalised; this is
     scipy's ``(R.from_quat(g).inv() * R.from_quat(a)).magnitude()`` and is sign-invariant.
     """
-    g = np.asarray(q_goal, dtype=np.float64)
-    a = np.asarray(q_actual, dtype=np.float64)
-    g = g / np.sqrt(np.sum(g * g, axis=-1, keepdims=True))
-    a = a / np.sqrt(np.sum(a * a, axis=-1, keepdims=True))
-    gx, gy, gz, gw = -g[..., 0], -g[..., 1], -g[..., 2], g[..., 3]  # conjugate of the goal
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    w = gw * aw - gx * ax - gy * ay - gz * az
-    vx = gw * ax + aw * gx + gy * az - gz * ay
-    vy = gw * ay + aw * gy + gz * ax - gx * az
-    vz = gw * az + aw * gz + gx * ay - gy * ax
+    vx, vy, vz, w = _quat_mul(*_unit_pair(q_goal, q_actual))
     return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), np.abs(w))
+
+
+def tilt_angle(q_goal, q_actual):
+    """The part of quat_angle(q_goal, q_actual) that no turn of the cube about the vertical axis
+    removes ("tilt"): min over psi of the angle of R_g^-1 R_z(psi) R_a (rad, in [0, pi]).
+
+    The angle of R_g^-1 R_z(psi) R_a equals that of R_z(psi) R_a R_g^-1 (a conjugate), so take
+    (x, y, z, w) = q_actual (x) conj(q_goal), the relative rotation in the world frame: turning by psi
+    maps w to w cos(psi/2) - z sin(psi/2) and keeps x^2 + y^2, so the best turn leaves
+        tilt = 2 atan2(sqrt(x^2 + y^2), sqrt(z^2 + w^2)).
+    quat_angle - tilt is the part that a turn about the vertical axis alone removes ("yaw").
+    """
+    g_conj, a = _unit_pair(q_goal, q_actual)
+    x, y, z, w = _quat_mul(a, g_conj)
+    return 2.0 * np.arctan2(np.sqrt(x * x + y * y), np.sqrt(z * z + w * w))
 
 
 def lowest_corner_height(pos, quat, width=CUBE_WIDTH):
@@ -393,7 +419,8 @@ def rrc_scores(goals, poses, counts):
     """Scores of runs of substeps with constant (goal, held camera pose): goals and poses (k, G) and
     (k, 7), counts (k,) substeps per run. rrc_score = -sum c (Eq. 1, per 1 kHz step, as
     ``move_cube_on_trajectory.evaluate_state``); for 7-D goals also rrc2020_score = -sum (c + angle/pi)/2
-    (``move_cube.evaluate_state`` difficulty 4), pos_dev = sum ||e_xyz||, ori_dev = sum angle."""
+    (``move_cube.evaluate_state`` difficulty 4), pos_dev = sum ||e_xyz||, ori_dev = sum angle,
+    tilt_dev = sum tilt_angle."""
     cost = rrc_position_cost(goals[:, :3], poses[:, :3])
     scores = {"rrc_score": -float(np.sum(cost * counts))}
     if goals.shape[1] == 7:
@@ -402,6 +429,7 @@ def rrc_scores(goals, poses, counts):
         scores["rrc2020_score"] = -float(np.sum((cost + angle / np.pi) / 2 * counts))
         scores["pos_dev"] = float(np.sum(dist * counts))
         scores["ori_dev"] = float(np.sum(angle * counts))
+        scores["tilt_dev"] = float(np.sum(tilt_angle(goals[:, 3:], poses[:, 3:]) * counts))
     return scores
 
 
@@ -545,11 +573,12 @@ class CubeTrajectoryEnv(gym.Env):
         """Apply one torque action for step_size substeps; returns (obs, r, terminated, truncated, info).
 
         The reward and the info errors compare the achieved goal after the action with the goal the
-        action was chosen for. info: rrc_score (pro also rrc2020_score, pos_dev, ori_dev) summed over
-        the substeps, is_success, pos_error / pos_success, xy_error / xy_success (what r_xy rewards),
-        ori_success (pro also ori_error), lifted (cube centre above LIFT_HEIGHT), airborne (its lowest
-        corner above AIRBORNE_CLEARANCE: off the floor, not tipped onto an edge), r_pos (r_xy + r_z, Eq. 3-4,
-        whatever the training reward; pro also r_ori, Eq. 5), time_index. Episodes never terminate; they
+        action was chosen for. info: rrc_score (pro also rrc2020_score, pos_dev, ori_dev, tilt_dev)
+        summed over the substeps, is_success, pos_error / pos_success, xy_error / xy_success (what r_xy
+        rewards), ori_success (pro also ori_error and tilt_error, its tilt_angle part), lifted (cube
+        centre above LIFT_HEIGHT), airborne (its lowest corner above AIRBORNE_CLEARANCE: off the floor,
+        not tipped onto an edge), r_pos (r_xy + r_z, Eq. 3-4, whatever the training reward; pro also
+        r_ori, Eq. 5), time_index. Episodes never terminate; they
         are truncated after max_steps.
         """
         a = self._checked_action(action)
@@ -586,8 +615,9 @@ class CubeTrajectoryEnv(gym.Env):
     def render(self, width=VIEW_SIZE[0], height=VIEW_SIZE[1]):
         """RGB frame (height + CAPTION_HEIGHT, 2 width, 3) uint8: the arena from above and low from
         the side (RENDER_VIEWS; the side view leaves the containment wall out, which would hide the
-        cube) from pybullet's CPU renderer, the active goal as a green wire cube, and a caption: time,
-        cube-to-goal distance, the episode's score so far (sum of info['rrc_score']). The marker is a
+        cube) from pybullet's CPU renderer, the active goal as a green wire cube (Pro: with each face's
+        colour, _goal_marker), and a caption (caption(): time, cube-to-goal distance, Pro also the
+        orientation error, the episode's score so far, the sum of info['rrc_score']). The marker is a
         visual-only body and the wall's colour is visual only, so the physics is unchanged."""
         if not self._built:
             raise RuntimeError("Call reset() before render().")
@@ -597,7 +627,7 @@ class CubeTrajectoryEnv(gym.Env):
         cid, t = self._cid, max(self._t, 0)
         goal = self._active_goal(t)
         if self._marker is None:
-            self._marker = _goal_marker(cid)
+            self._marker = _goal_marker(cid, faces=self.goal_dim == 7)
         p.resetBasePositionAndOrientation(self._marker, goal[:3], goal[3:7] if self.goal_dim == 7 else
                                           (0, 0, 0, 1), physicsClientId=cid)
         views = []
@@ -611,11 +641,27 @@ class CubeTrajectoryEnv(gym.Env):
                                    physicsClientId=cid)[2]
             views.append(np.asarray(img, dtype=np.uint8).reshape(height, width, 4)[:, :, :3])
         p.changeVisualShape(self._wall, -1, rgbaColor=CONTAINMENT_RGBA, physicsClientId=cid)
-        k = bisect.bisect_right(self._goal_times, t)
-        distance = np.linalg.norm(self.cube_state()[0] - goal[:3])
-        caption = (f"t = {t / 1000:6.2f} s   goal {k} of {len(self._goal_times)}   cube to goal "
-                   f"{distance * 100:5.1f} cm   score so far {self._score:,.0f}")
-        return _captioned(np.concatenate(views, axis=1), caption)
+        text, posed = self.caption()
+        return _captioned(np.concatenate(views, axis=1), text, POSED_RGB if posed else CAPTION_RGB)
+
+    def caption(self):
+        """render()'s caption and whether the goal is reached: time, goal k of n, the cube's distance
+        to the active goal (Pro: and its orientation error in degrees), the score so far; Pro adds
+        POSE_REACHED when both are within their thresholds (info['is_success']). The errors are the
+        env's own (_goal_info, on the observed pose): they equal the last step's info['pos_error'] and
+        info['ori_error'], except after a step at which the goal changed (info then compares with the
+        goal the action was chosen for, the caption with the new one)."""
+        t = max(self._t, 0)
+        goal, k = self._active_goal(t), bisect.bisect_right(self._goal_times, t)
+        err = self._goal_info(self._held[: self.goal_dim], goal)
+        to_goal = f"cube to goal {err['pos_error'] * 100:5.1f} cm"
+        if self.goal_dim == 3:
+            return (f"t = {t / 1000:6.2f} s   goal {k} of {len(self._goal_times)}   {to_goal}   "
+                    f"score so far {self._score:,.0f}"), False
+        posed = bool(err["is_success"])
+        return (f"t = {t / 1000:6.2f} s  goal {k} of {len(self._goal_times)}  {to_goal}, "
+                f"{math.degrees(err['ori_error']):5.1f} deg  score {self._score:,.0f}"
+                f"{'  ' + POSE_REACHED if posed else ''}"), posed
 
     def close(self):
         if getattr(self, "_cid", None) is not None and p.isConnected(self._cid):
@@ -741,7 +787,7 @@ class CubeTrajectoryEnv(gym.Env):
 
     def _goal_info(self, ag, goal):
         """Errors and successes of achieved goal ag vs goal. ori_success of the position task compares
-        the cube's rotation with the identity; ori_error is reported for pro only."""
+        the cube's rotation with the identity; ori_error and tilt_error are reported for pro only."""
         s = self.settings
         pos_err = float(np.linalg.norm(ag[:3] - goal[:3]))
         xy_err = float(np.linalg.norm(ag[:2] - goal[:2]))
@@ -753,7 +799,8 @@ class CubeTrajectoryEnv(gym.Env):
                 "airborne": float(lowest_corner_height(self._held[:3], self._held[3:],
                                                        CUBE_WIDTH * self._cube_scale) > AIRBORNE_CLEARANCE)}
         if self.goal_dim == 7:
-            info.update(ori_error=ori_err, r_ori=float(orientation_reward(ag, goal, s)))
+            info.update(ori_error=ori_err, tilt_error=float(tilt_angle(goal[3:], self._held[3:])),
+                        r_ori=float(orientation_reward(ag, goal, s)))
         info.update(pos_success=float(pos_ok), ori_success=float(ori_ok))
         return info
 
@@ -953,8 +1000,11 @@ CACHE_DIR = pathlib.Path(tempfile.gettempdir()) / "trifinger_env_cache"
 # --------------------------------------------------------------------------------------------------
 
 
-def _goal_marker(cid):
-    """A visual-only green wire cube of the cube's width (its 12 edges), no collision shape."""
+def _goal_marker(cid, faces=False):
+    """A visual-only green wire cube of the cube's width (its 12 edges), no collision shape. With
+    `faces` (the Pro task) each face also carries a thin square patch of the colour of the cube face
+    that belongs there (cube_face_colours), MARKER_PATCH of its width and just inside it, so that a
+    cube at the goal pose covers the patches and shows its own matching faces."""
     half, edges, frames = CUBE_WIDTH / 2, [], []
     for axis in range(3):
         for a, b in itertools.product((-half, half), repeat=2):
@@ -966,17 +1016,53 @@ def _goal_marker(cid):
             frames.append(centre)
     vis = p.createVisualShapeArray(shapeTypes=[p.GEOM_BOX] * 12, halfExtents=edges,
                                    visualFramePositions=frames, physicsClientId=cid)
-    marker = p.createMultiBody(baseVisualShapeIndex=vis, physicsClientId=cid)
+    patches, centres = [], []
+    for normal, rgb in (cube_face_colours().items() if faces else ()):
+        extent = [half * MARKER_PATCH if n == 0 else MARKER_PATCH_DEPTH / 2 for n in normal]
+        patches.append(p.createVisualShape(p.GEOM_BOX, halfExtents=extent, physicsClientId=cid,
+                                           rgbaColor=[c / 255 for c in rgb] + [1.0]))
+        centres.append([n * (half - MARKER_PATCH_DEPTH) for n in normal])
+    k = len(patches)  # the patches are fixed links of the marker body
+    marker = p.createMultiBody(baseVisualShapeIndex=vis, linkMasses=[0.0] * k,
+                               linkCollisionShapeIndices=[-1] * k, linkVisualShapeIndices=patches,
+                               linkPositions=centres, linkOrientations=[(0, 0, 0, 1)] * k,
+                               linkInertialFramePositions=[(0, 0, 0)] * k,
+                               linkInertialFrameOrientations=[(0, 0, 0, 1)] * k, linkParentIndices=[0] * k,
+                               linkJointTypes=[p.JOINT_FIXED] * k, linkJointAxis=[(0, 0, 1)] * k,
+                               physicsClientId=cid)
     p.changeVisualShape(marker, -1, rgbaColor=(0.1, 0.9, 0.1, 1.0), physicsClientId=cid)
     return marker
 
 
-def _captioned(image, text):
-    """image (H, W, 3) with a CAPTION_HEIGHT px dark bar below it holding `text`."""
+@functools.cache
+def cube_face_colours():
+    """{outward face normal in the cube's frame, e.g. (0, 0, 1): (R, G, B) 0-255} of the official cube
+    (trifinger-simulation's cube_v2): the colour of cube_v2_texture.png at the centre of each face's
+    texture coordinates in cube_v2.obj (OBJ's v counts up from the image's bottom row)."""
+    from PIL import Image  # Pillow: a dependency of matplotlib
+
+    folder = pathlib.Path(CUBE_URDF).parent
+    texture = np.asarray(Image.open(folder / "cube_v2_texture.png").convert("RGB"))
+    uvs, normals, colours = [], [], {}
+    for words in (line.split() for line in (folder / "cube_v2.obj").read_text().splitlines()):
+        if words[:1] == ["vt"]:
+            uvs.append([float(x) for x in words[1:3]])
+        elif words[:1] == ["vn"]:
+            normals.append(tuple(round(float(x)) for x in words[1:4]))
+        elif words[:1] == ["f"]:
+            corners = [[int(i) - 1 for i in corner.split("/")] for corner in words[1:]]  # v/vt/vn
+            u, v = np.mean([uvs[c[1]] for c in corners], axis=0)
+            row, col = int((1 - v) * texture.shape[0]), int(u * texture.shape[1])
+            colours[normals[corners[0][2]]] = tuple(int(x) for x in texture[row, col])
+    return colours
+
+
+def _captioned(image, text, rgb=CAPTION_RGB):
+    """image (H, W, 3) with a CAPTION_HEIGHT px dark bar below it holding `text` in colour `rgb`."""
     from PIL import Image, ImageDraw, ImageFont  # Pillow: a dependency of matplotlib
 
     bar = Image.new("RGB", (image.shape[1], CAPTION_HEIGHT), (20, 20, 20))
-    ImageDraw.Draw(bar).text((8, 8), text, fill=(235, 235, 235), font=ImageFont.load_default(size=14))
+    ImageDraw.Draw(bar).text((8, 8), text, fill=rgb, font=ImageFont.load_default(size=14))
     return np.concatenate([image, np.asarray(bar)], axis=0)
 
 

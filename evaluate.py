@@ -16,7 +16,9 @@ the arena radius and d_h = 0.1 m the goal-height range):
 use 2 d_r). For Pro policies we also report the paper's Table 4 deviations, the means over all n
 steps of dev_dis = ||p^t - g_xyz(t)|| (m) and dev_angle = angle(R(q^t)^-1 R(q_g(t))) (deg), and the
 RRC 2020 level-4 score  - sum_t 1/2 (pos_cost^t + dev_angle^t / pi)  (what the reference code
-reports; the README's "Deviations from the reference code" table, row "Pro score").
+reports; the README's "Deviations from the reference code" table, row "Pro score"). Orientation
+errors are also split (ours, not the paper's): tilt = min over psi of angle(R_g^-1 R_z(psi) R^t), the
+part no turn of the cube about the vertical removes (``env.tilt_angle``), and yaw = the rest.
 
 The env (``env.make(task, mode="rrc")``) adds these per-substep terms into ``info`` (``rrc_score``,
 ``rrc2020_score``, ``pos_dev``, ``ori_dev`` per agent step); ``run_episode`` below sums them,
@@ -105,14 +107,22 @@ def run_episode(policy, trajectory, task, *, dr=False, stuck=False, seed=0, agen
            "by_segment": segments.by_segment}
     if task == "pro":
         out.update(rrc2020_score=totals["rrc2020_score"], pos_dev_m=totals["pos_dev"] / n,
-                   ori_dev_rad=totals["ori_dev"] / n, ori_dev_deg=math.degrees(totals["ori_dev"] / n))
+                   ori_dev_rad=totals["ori_dev"] / n, ori_dev_deg=math.degrees(totals["ori_dev"] / n),
+                   **tilt_split(totals["ori_dev"] / n, totals["tilt_dev"] / n, "dev"))
     if render_steps:
         out["frames"] = frames
     return out
 
 
+def tilt_split(angle, tilt, kind):
+    """A mean orientation error `angle` (rad) split by its mean tilt part `tilt` (rad, env.tilt_angle:
+    what no turn about the vertical axis removes) into {tilt_<kind>_deg, yaw_<kind>_deg} (the rest:
+    what a turn about the vertical axis alone would remove), in degrees."""
+    return {f"tilt_{kind}_deg": math.degrees(tilt), f"yaw_{kind}_deg": math.degrees(angle - tilt)}
+
+
 DROP_GOAL_Z = env.CUBE_WIDTH / 2 + 0.02  # m: above this goal height a cube coming down is a drop
-INFO_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev")  # info terms summed per segment and episode
+INFO_SUMS = ("rrc_score", "rrc2020_score", "pos_dev", "ori_dev", "tilt_dev")  # summed per segment and episode
 
 
 class GoalSegments:
@@ -125,7 +135,8 @@ class GoalSegments:
     and segments_posed (both): where a policy loses its points, position or orientation.
     by_segment: one record per segment, in order: sim_steps, goal_z, score (sum of info's rrc_score
     over the segment), reached; Pro also oriented, rrc2020_score (its sum) and the segment's own
-    Table 4 means over its simulator steps, pos_dev_m and ori_dev_deg (``evaluate.py --segments``).
+    Table 4 means over its simulator steps, pos_dev_m and ori_dev_deg, the latter split into
+    tilt_dev_deg and yaw_dev_deg (``tilt_split``; ``evaluate.py --segments``).
     totals: the INFO_SUMS terms summed over the whole episode (run_episode's score and Table 4 means)."""
 
     def __init__(self, radius, ori_threshold=None, step_size=1):
@@ -155,7 +166,8 @@ class GoalSegments:
                     self.counts[k] = self.counts.get(k, 0) + int(ok)
                 record.update(oriented=int(oriented), rrc2020_score=self._sums["rrc2020_score"],
                               pos_dev_m=self._sums["pos_dev"] / n,
-                              ori_dev_deg=math.degrees(self._sums["ori_dev"] / n))
+                              ori_dev_deg=math.degrees(self._sums["ori_dev"] / n),
+                              **tilt_split(self._sums["ori_dev"] / n, self._sums["tilt_dev"] / n, "dev"))
             self.by_segment.append(record)
             self._sums, self._actions = dict.fromkeys(INFO_SUMS, 0.0), 0
         airborne = bool(info.get("airborne", 0.0))
@@ -166,10 +178,11 @@ class GoalSegments:
 TRAIN_KEYS = ("success", "xy_success", "xy_error", "pos_error", "lifted_any", "lifted_last", "airborne_any",
               "airborne_last")
 """--protocol train: what one training-type test episode reports (the Figure 2 measure, plus lifting)."""
-PRO_TRAIN_KEYS = ("pos_success", "ori_success", "ori_error_deg")
+PRO_TRAIN_KEYS = ("pos_success", "ori_success", "ori_error_deg", "tilt_error_deg", "yaw_error_deg")
 """--protocol train --task pro also reports 3-D position success and orientation success (error within
 the r_ori threshold, Eq. 5) at the last step and the orientation error in degrees (mean over the
-steps); 'success' is then pose success, position and orientation together (the env's is_success)."""
+steps), split into its tilt and yaw parts (``tilt_split``); 'success' is then pose success, position
+and orientation together (the env's is_success)."""
 TRAIN_STARTS = ("train", "rrc")  # --start: the noisy training start, or the RRC start (centre, yaw 0)
 
 
@@ -211,7 +224,8 @@ def train_measures(infos, task):
            "score": score, "steps": len(infos)}
     if task == "pro":
         out.update(pos_success=last["pos_success"], ori_success=last["ori_success"],
-                   ori_error_deg=float(np.degrees(steps("ori_error")).mean()))
+                   ori_error_deg=float(np.degrees(steps("ori_error")).mean()),
+                   **tilt_split(steps("ori_error").mean(), steps("tilt_error").mean(), "error"))
     return out
 
 
@@ -348,8 +362,10 @@ def evaluate(spec, task, s: EvalSettings, render_steps=0, progress=True, desc="s
 
 
 def summarize(results, task):
-    """Mean and sample SD (ddof=1; 0 for one episode) of each reported quantity."""
-    keys = ["score"] + (["rrc2020_score", "pos_dev_m", "ori_dev_deg"] if task == "pro" else [])
+    """Mean and sample SD (ddof=1; 0 for one episode) of each reported quantity (that every episode has)."""
+    keys = ["score"] + (["rrc2020_score", "pos_dev_m", "ori_dev_deg", "tilt_dev_deg", "yaw_dev_deg"]
+                        if task == "pro" else [])
+    keys = [k for k in keys if all(k in r for r in results)]
     v = {k: np.array([r[k] for r in results], dtype=float) for k in keys}
     return {k: (float(x.mean()), float(x.std(ddof=1)) if len(x) > 1 else 0.0) for k, x in v.items()}
 
@@ -385,8 +401,10 @@ def print_evaluation(results, task, spec, s, quick=False):
           "(mean +- SD)\nper episode: " + ", ".join(f"{r['score']:,.0f}" for r in results))
     if task == "pro":
         (pm, ps), (om, osd), (rm, rs) = summ["pos_dev_m"], summ["ori_dev_deg"], summ["rrc2020_score"]
+        (tm, tsd), (ym, ysd) = (summ.get(k, (math.nan,) * 2) for k in ("tilt_dev_deg", "yaw_dev_deg"))
         print(f"mean position deviation dev_dis: {pm:.4f} m +- {ps:.4f}\n"
-              f"mean orientation deviation dev_angle: {om:.1f} deg +- {osd:.1f}\n"
+              f"mean orientation deviation dev_angle: {om:.1f} deg +- {osd:.1f} = tilt {tm:.1f} +- {tsd:.1f} "
+              f"(no turn about the vertical removes it) + yaw {ym:.1f} +- {ysd:.1f}\n"
               f"RRC 2020 level-4 score: {rm:,.0f} +- {rs:,.0f}")
     if all("segments" in r for r in results):
         reached, total = sum(r["segments_reached"] for r in results), sum(r["segments"] for r in results)
@@ -486,8 +504,11 @@ def evaluate_train_protocol(spec, task, s, args):
     if task == "pro":
         labels.update(pos_success="3-D success at the last step", ori_success=(
             f"orientation within {np.degrees(env.EnvSettings.ori_threshold):.0f} deg at the last step"),
-            ori_error_deg="orientation error (mean over steps)")
-    units = {"xy_error": " m", "pos_error": " m", "ori_error_deg": " deg"}  # the rest: shares of episodes
+            ori_error_deg="orientation error (mean over steps)",
+            tilt_error_deg="  its tilt (no turn about the vertical removes)",
+            yaw_error_deg="  its yaw (a turn about the vertical removes)")
+    units = {"xy_error": " m", "pos_error": " m", "ori_error_deg": " deg", "tilt_error_deg": " deg",
+             "yaw_error_deg": " deg"}  # the rest: shares of episodes
     for k, label in labels.items():
         print(f"  {label:44s} {summary[k]['mean']:.4f} +- {summary[k]['se']:.4f}{units.get(k, '')}")
     if args.json:
@@ -509,7 +530,6 @@ RAW_KINDS = {"DR": ("dr-scratch", "trained with DR from scratch"),
 TABLE4_METHODS = {"ACTOR-CRITIC": "pro-actor-critic", "ACTOR": "pro-actor", "COLLECT": "pro-collect",
                   "SCRATCH": "pro-scratch"}
 KT_PRESETS = ("pro-actor-critic", "pro-actor", "pro-collect")  # the runs that need a teacher
-KT_EQUAL_EPOCH = 25  # Table 4 also shows ACTOR-CRITIC's kept epoch 25: the other schemes' budget (README)
 KT_BUDGET = ("workers", "agents", "physics", "epochs")  # what a missing KT run copies from an existing one
 FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers), panels, runs, seeds
     "2": ("figure2", "Figure 2: success rate (final goal achieved) vs env steps, mean over seeds.",
@@ -531,7 +551,9 @@ FIGURES = {  # --figure: file, headline, the paper's stated outcome (no numbers)
             ("(b) orientation reward r_ori per test episode", "reward (sum over 90 steps)", "reward_ori",
              "{:,.1f}"),
             ("(c) pose reward r_xy + r_z + r_ori per test episode", "reward (sum over 90 steps)",
-             "reward_pose", "{:,.1f}")],
+             "reward_pose", "{:,.1f}"),
+            ("(d) orientation error per test episode (ours; not in the paper)", "deg (mean over 90 steps)",
+             "ori_error_deg", "{:.1f}")],
            TABLE4_METHODS, (KT_SEED,)),
 }
 
@@ -650,23 +672,27 @@ class Tables:
         teacher = self.teacher()  # first: the KT runs need the teacher
         spec = None if teacher is None else checkpoint_spec(teacher, "pro", goal_only=True)[1]
         res = {"TEACHER": None if spec is None else self.run(spec, "pro")}
-        res.update({m: self.kt_episodes(preset) for m, preset in TABLE4_METHODS.items()})
+        epochs = {}
+        for m, preset in TABLE4_METHODS.items():
+            res[m], epochs[m] = self.kt_episodes(preset)
         out = {m: res[m] for m in PAPER["table4"]}
-        early = self.folder("pro-actor-critic", KT_SEED) / f"checkpoint-e{KT_EQUAL_EPOCH}.pt"
-        if early.is_file():  # ACTOR-CRITIC at the others' budget, beside its last epoch
-            out[f"AC e{KT_EQUAL_EPOCH}"] = self.run(checkpoint_spec(early, "pro")[1], "pro")
+        ac = self.folder(TABLE4_METHODS["ACTOR-CRITIC"], KT_SEED)
+        for n in sorted({e for m, e in epochs.items() if e is not None and e != epochs["ACTOR-CRITIC"]}):
+            early = ac / f"checkpoint-e{n}.pt"  # ACTOR-CRITIC at another run's budget, beside its last epoch
+            if early.is_file():
+                out[f"AC e{n}"] = self.run(checkpoint_spec(early, "pro")[1], "pro")
         return out
 
     def kt_episodes(self, preset):
-        """A KT run's Pro episodes, None if it is missing: of the kept checkpoint-e<N>.pt of its
-        checkpoint.pt's epoch N where one exists (the slim copy of the same weights whose sitting
-        wrote eval-e<N>-official.json), else of checkpoint.pt."""
+        """(A KT run's Pro episodes, its epoch), (None, None) if it is missing: of the kept
+        checkpoint-e<N>.pt of its checkpoint.pt's epoch N where one exists (the slim copy of the same
+        weights whose sitting wrote eval-e<N>-official.json), else of checkpoint.pt."""
         path = self.need(preset, KT_SEED, "checkpoint.pt")
         if path is None:
-            return None
+            return None, None
         spec = checkpoint_spec(path, "pro")[1]
         kept = path.with_name(f"checkpoint-e{spec[4]['epoch']}.pt")
-        return self.run(checkpoint_spec(kept, "pro")[1] if kept.is_file() else spec, "pro")
+        return self.run(checkpoint_spec(kept, "pro")[1] if kept.is_file() else spec, "pro"), spec[4]["epoch"]
 
     def scale(self, n):
         """How many episodes a table cell averages, in words."""
@@ -759,15 +785,22 @@ def table3(t: Tables):
     return t.footer(lines + [SIM_NOTE])
 
 
+def _all_have(res, key):
+    """Whether every episode of `res` (None: a missing run) holds `key` (older files may lack it)."""
+    return bool(res) and all(key in e for e in res)
+
+
 def table4(t: Tables):
     """Table 4: Pro-task mean deviations of the KT modes and of the teacher (15 episodes)."""
     res = t.kt_results()
-    p = {m: PAPER["table4"].get(m) for m in res}  # AC e25: no paper number (the paper trains 500 epochs)
+    p = {m: PAPER["table4"].get(m) for m in res}  # AC e<N>: no paper number (the paper trains 500 epochs)
     rows = {"position dev_dis (m), paper": [f"{v[0]:.3f}" if v else "-" for v in p.values()],
             "position dev_dis (m), ours": [_f(_mean(r, "pos_dev_m"), "{:.3f}") for r in res.values()],
             "orientation dev_angle (deg), paper": [f"{v[1]:.1f}" if v else "-" for v in p.values()],
             "orientation dev_angle (deg), ours": [_f(_mean(r, "ori_dev_deg"), "{:.1f}")
                                                   for r in res.values()],
+            "  of it tilt (deg), ours": [_f(_mean(r, "tilt_dev_deg") if _all_have(r, "tilt_dev_deg")
+                                           else None, "{:.1f}") for r in res.values()],
             "RRC 2020 level-4 score, ours": [_f(_mean(r, "rrc2020_score")) for r in res.values()]}
     lines = [(f"Table 4: mean deviations in simulation over 15 Pro trajectories (paper) | {t.scale(15)} "
              "(ours)."),
@@ -856,6 +889,9 @@ def figure(t: Tables, which, out_dir="figures"):
              for label, preset in presets.items()}
     runs = {label: paths for label, paths in found.items() if paths}  # a variant with no run is not drawn
     progress = {p: read_progress(p) for paths in runs.values() for p in paths}
+    for cols in progress.values():  # panel (d): the error in degrees (progress.csv logs radians)
+        if "ori_error" in cols:
+            cols["ori_error_deg"] = np.degrees(cols["ori_error"])
     lines, panels = [headline, "Paper: " + outcome, "Ours:"], []
     xlabel = "epoch (79,200 env steps with 8 agents)" if kt else "environment steps per agent"
     for title, ylabel, column, fmt in panel_specs:
@@ -871,9 +907,10 @@ def figure(t: Tables, which, out_dir="figures"):
         lines += [f"  {label:<48} final {fmt.format(c[1][-1])} at {'epoch ' * kt}{c[0][-1]:,.0f}"
                   + (f" per agent (trend {c[3][-1]:.3f})" if c[3:] else "") for label, c in curves.items()]
     if kt:
-        lines += kt_verdicts({label: progress[paths[0]] for label, paths in runs.items()})
+        cols = {label: progress[paths[0]] for label, paths in runs.items()}
+        lines += kt_verdicts(cols) + kt_orientation(t, cols)
     path = Path(out_dir) / f"{name}{'-quick' if t.quick else ''}.png"
-    _plot(panels, path)
+    _plot(panels, path, per_row=2 if kt else 3)
     return t.footer(lines + [f"wrote {path}"])
 
 
@@ -903,7 +940,8 @@ def kt_verdicts(cols):
     KT_SE standard errors, paired by epoch), with the numbers it was judged on: means over the first
     / last KT_WINDOW of the epochs all four runs have (a longer run is cut to the common epochs) of
     the test episodes' xy success and rewards (reward_pos = r_xy + r_z, reward_ori = r_ori,
-    reward_pose = both, per 90-step episode)."""
+    reward_pose = both, per 90-step episode); orientation on the mean orientation error in degrees
+    (ori_error_deg; r_ori is -89 to -90 of -90 for every run, too coarse to rank them)."""
     missing = [m for m in TABLE4_METHODS if m not in cols]
     if missing:
         return [" Verdicts on the paper's claims: need all four runs (missing: " + ", ".join(missing) + ")."]
@@ -924,6 +962,8 @@ def kt_verdicts(cols):
 
     pose, pos, ori, xy = w("reward_pose", "last"), w("reward_pos", "first"), w("reward_ori", "last"), \
         w("xy_success", "first")
+    ori_deg = w("ori_error_deg", "last")
+    ori_low = {k: -v for k, v in ori_deg.items()}
     scratch_xy = float(np.nanmean(w("xy_success", "last")["SCRATCH"]))
     lowest = {k: -v for k, v in pose.items()}
     fails = _above(lowest["SCRATCH"], others(lowest, "SCRATCH"))
@@ -935,9 +975,9 @@ def kt_verdicts(cols):
             claim("ACTOR-CRITIC reaches positions from the beginning (highest first position reward)",
                   _above(pos["ACTOR-CRITIC"], others(pos, "ACTOR-CRITIC")),
                   f"first position reward {means(pos)}; first xy success {means(xy, '{:.2f}')}"),
-            claim("ACTOR-CRITIC learns orientation best (highest last orientation reward)",
-                  _above(ori["ACTOR-CRITIC"], others(ori, "ACTOR-CRITIC")),
-                  f"last orientation reward {means(ori, '{:,.2f}')}"),
+            claim("ACTOR-CRITIC learns orientation best (lowest last orientation error)",
+                  _above(ori_low["ACTOR-CRITIC"], others(ori_low, "ACTOR-CRITIC")),
+                  f"last orientation error {means(ori_deg)} deg; last r_ori {means(ori, '{:,.2f}')}"),
             claim("COLLECT beats SCRATCH (last pose reward)", _above(pose["COLLECT"], [pose["SCRATCH"]]),
                   f"last pose reward {means({k: pose[k] for k in ('COLLECT', 'SCRATCH')})}"),
             claim("ACTOR is the worst KT scheme (last pose reward below ACTOR-CRITIC's and COLLECT's)",
@@ -945,10 +985,49 @@ def kt_verdicts(cols):
                   f"last pose reward {means({k: pose[k] for k in ('ACTOR', 'ACTOR-CRITIC', 'COLLECT')})}")]
 
 
+def _verdict(d, se):
+    """'holds' if the gap d exceeds KT_SE standard errors, 'does not hold' if -d does, else 'within noise'."""
+    return "holds" if d > KT_SE * se else "does not hold" if -d > KT_SE * se else "within noise"
+
+
+def kt_orientation(t: Tables, cols):
+    """ACTOR-CRITIC against COLLECT on orientation, beyond the four runs' common epochs: the test
+    episodes' orientation error (deg) over the epochs both have (first / last KT_WINDOW, COLLECT
+    minus ACTOR-CRITIC paired by epoch); dev_angle on the 15 RRC trajectories at each kept epoch N
+    both sitting files exist for (eval-eN-official.json, COLLECT minus ACTOR-CRITIC paired by
+    trajectory; its tilt part too where both hold it); and each run's orientation trend (ori_trend)."""
+    trends = ["  " + ori_trend_line(k, c) for k, c in cols.items() if "ori_error" in c]
+    if "ACTOR-CRITIC" not in cols or "COLLECT" not in cols:
+        return [" Orientation, ACTOR-CRITIC vs COLLECT: needs both runs."] + trends
+    lines = [" Orientation, ACTOR-CRITIC vs COLLECT ('holds': ACTOR-CRITIC lower by more than "
+             f"{KT_SE:g} SE, paired):"]
+    ac, co = (np.asarray(_column(cols[k], "ori_error_deg", k), float) for k in ("ACTOR-CRITIC", "COLLECT"))
+    n = min(len(ac), len(co))
+    for part, window in (("first", slice(0, min(KT_WINDOW, n))), ("last", slice(max(0, n - KT_WINDOW), n))):
+        d, se = _gap(co[window], ac[window])
+        lines.append(f"  {_verdict(d, se):13s} test episodes, {part} {KT_WINDOW} of the {n} common epochs: "
+                     f"COLLECT minus ACTOR-CRITIC {d:+.1f} +- {se:.1f} deg (ACTOR-CRITIC "
+                     f"{np.mean(ac[window]):.1f})")
+    folders = {k: t.folder(TABLE4_METHODS[k], KT_SEED) for k in ("ACTOR-CRITIC", "COLLECT")}
+    kept = sorted(int(m[1]) for f in folders["COLLECT"].glob("eval-e*-official.json")
+                  if (m := re.fullmatch(r"eval-e(\d+)-official", f.stem))
+                  and (folders["ACTOR-CRITIC"] / f.name).is_file())
+    for epoch in kept:
+        a, b = (json.loads((folders[k] / f"eval-e{epoch}-official.json").read_text())
+                for k in ("ACTOR-CRITIC", "COLLECT"))
+        _same_episodes("ACTOR-CRITIC", a, "COLLECT", b)
+        for key in ("ori_dev_deg", "tilt_dev_deg"):
+            if all(key in e for e in a["episodes"] + b["episodes"]):
+                d, se = _gap([e[key] for e in b["episodes"]], [e[key] for e in a["episodes"]])
+                lines.append(f"  {_verdict(d, se):13s} 15 RRC trajectories at epoch {epoch}: {key} COLLECT "
+                             f"minus ACTOR-CRITIC {d:+.1f} +- {se:.1f} deg")
+    return lines + trends
+
+
 CURVE_COLUMNS = ("success_rate", "xy_success", "test_score", "xy_error", "pos_error", "ori_error")
 """--curve RUN: the progress.csv columns drawn for a position-task run (where logged)."""
 PRO_CURVE_COLUMNS = ("success_rate", "pos_success", "ori_success", "xy_success", "reward_pos", "reward_ori",
-                     "reward_pose", "ori_error", "lifted_last", "q_mean", "critic_loss")
+                     "reward_pose", "ori_error", "tilt_error", "lifted_last", "q_mean", "critic_loss")
 """--curve RUN of a Pro run (one that logs reward_ori): pose, position and orientation success, the
 three test rewards (the KT figure's panels), orientation error, lifting and the critic's scale."""
 
@@ -967,7 +1046,8 @@ def learning_curve(run, out=None):
               if c in cols and np.isfinite(cols[c]).any()]
     out = Path(out) if out else Path(run) / "learning_curve.png"
     _plot(panels, out)
-    return f"wrote {out} ({len(x)} epochs, {x[-1]:,.0f} env steps)"
+    lines = [ori_trend_line(Path(run).name, cols)] if "reward_ori" in cols and "ori_error" in cols else []
+    return "\n".join(lines + [f"wrote {out} ({len(x)} epochs, {x[-1]:,.0f} env steps)"])
 
 
 TREND_STEPS = 500_000  # env steps in all: the window of the trend lines of compare_curves
@@ -978,6 +1058,40 @@ def run_agents(run):
     """The agents of a run (config.json: --agents, or one per worker for runs made before it)."""
     cfg = json.loads((Path(run) / "config.json").read_text())
     return int(cfg.get("agents") or cfg.get("workers") or 1)
+
+
+ORI_TREND_EPOCHS = 50  # --curve / --figure kt: the orientation-error trend is fitted over the last 50 epochs
+ORI_TARGET_DEG = PAPER["table4"]["ACTOR-CRITIC"][1]  # the paper's ACTOR-CRITIC dev_angle (75.8 deg)
+
+
+def ori_trend(cols, window=ORI_TREND_EPOCHS, target=ORI_TARGET_DEG):
+    """Least-squares line y = a + b e through the test episodes' mean orientation error (progress.csv
+    ori_error, in degrees) over the last `window` epochs e: slope 10 b (deg per 10 epochs) +- its SE,
+    sqrt(s^2 / sum (e - mean e)^2) with s^2 = sum of squared residuals / (n - 2), and the epoch at
+    which the line reaches `target` ((target - a) / b; None unless the slope is negative). Returns
+    None with fewer than 3 epochs."""
+    e = np.asarray(cols["epoch"], float)[-window:]
+    y = np.degrees(np.asarray(cols["ori_error"], float))[-window:]
+    if len(e) < 3:
+        return None
+    b, a = np.polyfit(e, y, 1)
+    s2 = np.sum((y - (a + b * e)) ** 2) / (len(e) - 2)
+    se = math.sqrt(s2 / np.sum((e - e.mean()) ** 2))
+    return {"first": int(e[0]), "last": int(e[-1]), "slope": 10 * b, "se": 10 * se,
+            "fit_last": a + b * e[-1], "reach_epoch": (target - a) / b if b < 0 else None}
+
+
+def ori_trend_line(name, cols):
+    """One line of ori_trend's numbers for the run `name`, saying plainly when the slope is flat."""
+    tr = ori_trend(cols)
+    if tr is None:
+        return f"{name}: fewer than 3 epochs, no orientation trend"
+    flat = " (flat: within 1 SE of zero or rising)" if tr["slope"] > -tr["se"] else ""
+    reach = (f"; the line reaches {ORI_TARGET_DEG} deg at epoch {tr['reach_epoch']:,.0f}" if tr["reach_epoch"]
+             else f"; the line never reaches {ORI_TARGET_DEG} deg")
+    return (f"{name}: orientation error over epochs {tr['first']}-{tr['last']}: slope {tr['slope']:+.2f} +- "
+            f"{tr['se']:.2f} deg per 10 epochs{flat}, fit {tr['fit_last']:.1f} deg at epoch {tr['last']}"
+            + reach)
 
 
 def trend(x, y, window=TREND_STEPS):
@@ -1015,9 +1129,11 @@ def compare_curves(runs, out):
 
 
 PAIRED_KEYS = ("success", "xy_success", "airborne_last", "lifted_last", "xy_error", "score", "pos_success",
-               "ori_success", "ori_error_deg", "pos_dev_m", "ori_dev_deg")
+               "ori_success", "ori_error_deg", "tilt_error_deg", "yaw_error_deg", "pos_dev_m", "ori_dev_deg",
+               "tilt_dev_deg", "yaw_dev_deg")
 """--paired: what two evaluations of the same episodes are compared on (where both files hold it)."""
-LOWER_IS_BETTER = ("xy_error", "ori_error_deg", "pos_dev_m", "ori_dev_deg")
+LOWER_IS_BETTER = ("xy_error", "ori_error_deg", "tilt_error_deg", "yaw_error_deg", "pos_dev_m", "ori_dev_deg",
+                   "tilt_dev_deg", "yaw_dev_deg")
 PAIRED_SAME = ("task", "protocol", "start", "seed", "physics", "simulation", "simulator_steps_per_episode")
 """--paired: what must agree for two --json files to hold the same episodes."""
 
@@ -1116,23 +1232,31 @@ def _segment_records(path):
 def _segment_measures(records):
     """{measure: array (episodes, segments)} of one file: dev_dis, dev_angle, within radius / threshold,
     and the RRC 2020 level-4 score split into its position part -sum_t c^t / 2 and its orientation part
-    -sum_t angle^t / (2 pi) (the split of env.py's rrc2020_score; Pro files only), else the score."""
+    -sum_t angle^t / (2 pi) (the split of env.py's rrc2020_score; Pro files only), else the score.
+    Files with the tilt split (tilt_split) also give dev_tilt (deg) and tilt_points, the orientation
+    points lost to tilt alone, -sum_t tilt^t / (2 pi); ori_points - tilt_points is lost to yaw."""
     def col(key):
         return np.array([[seg[key] for seg in episode] for episode in records], dtype=float)
     if "ori_dev_deg" not in records[0][0]:
         return {"reached": col("reached"), "score": col("score")}
-    ori_points = -np.radians(col("ori_dev_deg")) * col("sim_steps") / (2 * np.pi)
-    return {"dev_dis": col("pos_dev_m"), "dev_angle": col("ori_dev_deg"), "reached": col("reached"),
-            "oriented": col("oriented"), "pos_points": col("rrc2020_score") - ori_points,
-            "ori_points": ori_points}
+    def points(key):
+        return -np.radians(col(key)) * col("sim_steps") / (2 * np.pi)
+    ori_points = points("ori_dev_deg")
+    out = {"dev_dis": col("pos_dev_m"), "dev_angle": col("ori_dev_deg"), "reached": col("reached"),
+           "oriented": col("oriented"), "pos_points": col("rrc2020_score") - ori_points,
+           "ori_points": ori_points}
+    if all("tilt_dev_deg" in seg for episode in records for seg in episode):
+        out.update(dev_tilt=col("tilt_dev_deg"), tilt_points=points("tilt_dev_deg"))
+    return out
 
 
 SEGMENT_FORMATS = {"dev_dis": "{:.4f}", "dev_angle": "{:.1f}", "reached": "{:.2f}", "oriented": "{:.2f}",
-                   "pos_points": "{:,.0f}", "ori_points": "{:,.0f}", "score": "{:,.0f}"}
+                   "pos_points": "{:,.0f}", "ori_points": "{:,.0f}", "score": "{:,.0f}", "dev_tilt": "{:.1f}",
+                   "tilt_points": "{:,.0f}"}
 """--segments: the columns and how their means print (reached / oriented: a share of the episodes;
 one file's table counts them instead)."""
 SEGMENT_COUNTS = ("reached", "oriented")
-SEGMENT_TOTALS = ("pos_points", "ori_points", "score")  # --segments: also summed over the whole episode
+SEGMENT_TOTALS = ("pos_points", "ori_points", "score", "tilt_points")  # --segments: also summed per episode
 
 
 def segments(a_path, b_path=None):
@@ -1162,8 +1286,9 @@ def segments(a_path, b_path=None):
     b, rec_b = _segment_records(b_path)
     _same_episodes(a_path, a, b_path, b)
     m_b = _segment_measures(rec_b)
-    if m_a.keys() != m_b.keys() or m_a[keys[0]].shape != m_b[keys[0]].shape:
+    if ("dev_dis" in m_a) != ("dev_dis" in m_b) or m_a[keys[0]].shape != m_b[keys[0]].shape:
         raise UsageError(f"{a_path} and {b_path} hold different goal segments; pair files of one task.")
+    keys = [k for k in keys if k in m_b]  # a file written before the tilt split pairs without it
     lines += ["", f"B {b_path}: {_named(b)}",
               "B minus A per segment, paired over the same episodes: mean +- SE",
               f"{'seg':>3} " + " ".join(f"{k:>21}" for k in keys)]

@@ -84,6 +84,13 @@ env.py
   render(): two views and a caption (score so far = the sum of info['rrc_score']), physics unchanged;
   save_video: GIF, MP4, and a PNG still of 4 frames spread evenly to the end
     -> test_env_render_marker_does_not_change_physics, test_env_save_video_gif_mp4_and_still_frames
+  the Pro marker's faces carry the cube_v2 face colours: a cube at its goal pose shows the marker's
+  colour on every visible face, turned 90 deg it does not; the caption's angle is info['ori_error']
+    -> test_env_pro_marker_faces_show_the_goal_orientation,
+       test_env_pro_caption_shows_info_ori_error_and_the_reached_pose
+  tilt_angle (what no turn about the vertical removes) against a brute-force yaw search and the angle
+  between the two frames' up directions; random goals vs an upright cube average 90 deg
+    -> test_env_tilt_angle_hand_made_rotations_and_oracles
 
 her.py
   HER future strategy within goal windows (T_end = window * ceil((t+1)/window))
@@ -263,6 +270,7 @@ import gymnasium as gym
 import numpy as np
 import pybullet
 import pytest
+import scipy.stats
 import torch
 import torch.multiprocessing as mp
 from gymnasium.utils.env_checker import check_env
@@ -435,6 +443,107 @@ def test_env_render_marker_does_not_change_physics(physics):
     assert np.allclose(wall, env.CONTAINMENT_RGBA) and u._score == score
 
 
+def _env_marker_face_checks(e):
+    """For each view of e.render() and each face of the Pro goal marker that faces its camera: (the
+    colour pybullet holds for the marker's patch on that face, the cube_v2 face colour nearest in
+    chromaticity to the rendered pixels (median of 3 x 3) where the cube's face centre in that
+    direction projects, were the cube at the goal). The camera is rebuilt from env.RENDER_VIEWS; the
+    patch's direction is its link's world position (pybullet forward kinematics) from the goal's."""
+    u, frame = e.unwrapped, e.render()
+    (w, h), cid = env.VIEW_SIZE, u._cid
+    colours = np.array(list(env.cube_face_colours().values()), dtype=float)
+    chroma = (colours + 1) / (colours + 1).sum(axis=1, keepdims=True)
+    goal, out = u._active_goal(max(u._t, 0)), []
+    shapes = pybullet.getVisualShapeData(u._marker, physicsClientId=cid)
+    for v, (target, distance, yaw, pitch, fov) in enumerate(env.RENDER_VIEWS.values()):
+        view = np.array(pybullet.computeViewMatrixFromYawPitchRoll(target, distance, yaw, pitch, 0.0, 2))
+        view = view.reshape(4, 4).T
+        proj = np.array(pybullet.computeProjectionMatrixFOV(fov, w / h, 0.01, 2.0)).reshape(4, 4).T
+        camera = -view[:3, :3].T @ view[:3, 3]
+        for i in range(pybullet.getNumJoints(u._marker, physicsClientId=cid)):
+            link = pybullet.getLinkState(u._marker, i, computeForwardKinematics=True, physicsClientId=cid)
+            normal = np.array(link[4]) - goal[:3]
+            normal /= np.linalg.norm(normal)
+            face = goal[:3] + normal * env.CUBE_WIDTH / 2
+            if normal @ (camera - face) < 0.3 * np.linalg.norm(camera - face):
+                continue  # a face turned away from (or nearly edge-on to) this camera
+            clip = proj @ view @ np.r_[face, 1.0]
+            x, y = int((clip[0] / clip[3] + 1) / 2 * w), int((1 - clip[1] / clip[3]) / 2 * h)
+            px = np.median(frame[y - 1:y + 2, v * w + x - 1:v * w + x + 2].reshape(-1, 3), axis=0) + 1
+            nearest = colours[np.argmin(np.linalg.norm(chroma - px / px.sum(), axis=1))]
+            rgba = next(d[7] for d in shapes if d[1] == i)
+            out.append((tuple(round(c * 255) for c in rgba[:3]), tuple(int(c) for c in nearest)))
+    return out
+
+
+def test_env_pro_marker_faces_show_the_goal_orientation():
+    """The Pro goal marker carries, on each face, the colour of the cube face that belongs there. With
+    the cube placed exactly at a goal pose that is not the identity (reset's cube_pose option), every
+    visible face centre of the cube renders in the colour the marker gives that face (4 faces over
+    the two views, for each of two goals); with the cube turned 90 deg about any one of its axes, at
+    least one visible face differs (the negative control). With the cube away from the goal, the
+    marker's own patches render in their colours. The six colours are the official cube_v2 texture's,
+    read at each face's texture coordinates: the cube at the RRC start (identity) shows its +z colour
+    from above. The position task's marker keeps its bare wire cube (no patches)."""
+    e = env.make("pro", mode="rrc", physics="fast")
+    for angles in ([30, 20, 50], [-70, 10, 140]):
+        turn = Rotation.from_euler("xyz", angles, degrees=True)
+        goal = np.r_[0.02, -0.03, 0.07, turn.as_quat()]
+        e.reset(seed=0, options={"trajectory": [(0, goal)], "cube_pose": (goal[:3], goal[3:])})
+        checks = _env_marker_face_checks(e)
+        assert len(checks) >= 4 and all(marker == seen for marker, seen in checks), checks
+        for axis in "xyz":
+            turned = (turn * Rotation.from_euler(axis, 90, degrees=True)).as_quat()
+            e.reset(seed=0, options={"trajectory": [(0, goal)], "cube_pose": (goal[:3], turned)})
+            assert not all(marker == seen for marker, seen in _env_marker_face_checks(e)), axis
+        e.reset(seed=0, options={"trajectory": [(0, goal)], "cube_pose": ((0.0, 0.08, 0.0325), (0, 0, 0, 1))})
+        checks = _env_marker_face_checks(e)
+        assert len(checks) >= 4 and all(marker == seen for marker, seen in checks), checks
+    assert len(env.cube_face_colours()) == 6 and len(set(env.cube_face_colours().values())) == 6
+    e.reset(seed=0)
+    (w, h), top = env.VIEW_SIZE, np.array(env.cube_face_colours()[(0, 0, 1)], dtype=float) + 1
+    view = np.array(pybullet.computeViewMatrixFromYawPitchRoll(*env.RENDER_VIEWS["above"][:4], 0.0, 2))
+    proj = np.array(pybullet.computeProjectionMatrixFOV(env.RENDER_VIEWS["above"][4], w / h, 0.01, 2.0))
+    clip = proj.reshape(4, 4).T @ view.reshape(4, 4).T @ np.r_[0.0, 0.0, env.CUBE_WIDTH, 1.0]
+    x, y = int((clip[0] / clip[3] + 1) / 2 * w), int((1 - clip[1] / clip[3]) / 2 * h)
+    px = e.render()[y, x].astype(float) + 1
+    assert np.linalg.norm(px / px.sum() - top / top.sum()) < 0.05
+    position = env.make("position", physics="fast")
+    position.reset(seed=0)
+    position.render()
+    assert pybullet.getNumJoints(position.unwrapped._marker, physicsClientId=position.unwrapped._cid) == 0
+
+
+def test_env_pro_caption_shows_info_ori_error_and_the_reached_pose():
+    """The Pro caption's orientation error is info['ori_error'] of the step just taken (in degrees, as
+    printed), and its distance info['pos_error'], at every step but the one where the goal changes
+    (there: the angle to the new goal, the env's quat_angle of the observed pose); POSE_REACHED shows
+    exactly when info['is_success'], in POSED_RGB: a cube placed at its goal pose shows it, a cube
+    away from it does not."""
+    rng = np.random.default_rng(2)
+    traj = [(0, env.sample_goal("pro", rng)), (200, env.sample_goal("pro", rng))]
+    e = env.make("pro", mode="rrc", physics="fast")
+    e.reset(seed=1, options={"trajectory": traj})
+    for k, act in enumerate(_env_actions(5, 8)):
+        info = e.step(act)[4]
+        text, posed = e.unwrapped.caption()
+        cm, deg = (float(x) for x in re.search(r"cube to goal\s+([\d.]+) cm,\s+([\d.]+) deg", text).groups())
+        u = e.unwrapped
+        if k == 3:  # the step after which goal 2 (t = 200) is active: the caption compares with it
+            assert "goal 2 of 2" in text
+            assert deg == round(math.degrees(env.quat_angle(traj[1][1][3:], u._held[3:])), 1)
+        else:
+            assert deg == round(math.degrees(info["ori_error"]), 1)
+            assert cm == round(info["pos_error"] * 100, 1)
+        assert posed == bool(info["is_success"]) == (env.POSE_REACHED in text)
+    goal = traj[0][1]
+    e.reset(seed=1, options={"trajectory": [(0, goal)], "cube_pose": (goal[:3], goal[3:])})
+    text, posed = e.unwrapped.caption()
+    assert posed and text.endswith(env.POSE_REACHED) and " 0.0 deg" in text
+    bar = e.render()[env.VIEW_SIZE[1]:]
+    assert np.any(np.all(bar == env.POSED_RGB, axis=-1))  # the text is drawn in the reached colour
+
+
 def test_env_save_video_gif_mp4_and_still_frames(tmp_path):
     """save_video: a GIF of every frame at VIDEO_FPS (100 ms each), an MP4, and a PNG still of the
     frames at indices 10 (i + 1) // 4 - 1 = 1, 4, 6, 9 of 10, two a row, hand-computed."""
@@ -565,6 +674,43 @@ def test_env_orientation_reward_21_vs_23_degrees_and_quat_sign():
     q2 = Rotation.random(50, random_state=2).as_quat()
     oracle = (Rotation.from_quat(q).inv() * Rotation.from_quat(q2)).magnitude()
     assert np.allclose(env.quat_angle(q, q2), oracle, rtol=0, atol=1e-9)
+
+
+def _env_tilt_oracle(q_goal, q_actual):
+    """The tilt as the angle between the directions that point up in the goal's and the cube's frames:
+    arccos of the dot product of the bottom rows of their rotation matrices (scipy)."""
+    up_g = Rotation.from_quat(q_goal).as_matrix()[..., 2, :]
+    up_a = Rotation.from_quat(q_actual).as_matrix()[..., 2, :]
+    return np.arccos(np.clip(np.sum(up_g * up_a, axis=-1), -1.0, 1.0))
+
+
+def test_env_tilt_angle_hand_made_rotations_and_oracles():
+    """env.tilt_angle, the part of the orientation error that no turn about the vertical removes. A
+    cube at goal g turned 40 deg about the world's z axis: tilt 0, error 40; tilted 30 deg about the
+    world's x axis: tilt 30, error 30; tilted 30 about x, then turned 50 about z: tilt 30, error above
+    it. On random pairs it equals a brute-force minimum over 20,001 yaws (scipy) and the angle
+    between the directions that point up in the two frames; the quaternions' signs do not matter. An
+    upright cube against 20,000 uniformly random goals averages 90 deg of tilt (the angle of a random
+    direction to the vertical, mean pi/2, SD 39 deg: SE 0.3 deg)."""
+    g = Rotation.from_euler("xyz", [0.4, -1.1, 2.0])
+    for world_turn, tilt, angle in (("z", 0, 40), ("x", 30, 30)):
+        a = Rotation.from_euler(world_turn, angle, degrees=True) * g
+        assert np.degrees(env.tilt_angle(g.as_quat(), a.as_quat())) == pytest.approx(tilt, abs=1e-6)
+        assert np.degrees(env.quat_angle(g.as_quat(), a.as_quat())) == pytest.approx(angle, abs=1e-6)
+    a = Rotation.from_euler("z", 50, degrees=True) * Rotation.from_euler("x", 30, degrees=True) * g
+    assert np.degrees(env.tilt_angle(g.as_quat(), -a.as_quat())) == pytest.approx(30, abs=1e-6)
+    assert np.degrees(env.quat_angle(g.as_quat(), a.as_quat())) > 30 + 10
+    q = Rotation.random(40, random_state=3).as_quat()
+    q2 = Rotation.random(40, random_state=4).as_quat()
+    yaws = Rotation.from_euler("z", np.linspace(-np.pi, np.pi, 20001)[:, None])
+    brute = [(Rotation.from_quat(q[i]).inv() * yaws * Rotation.from_quat(q2[i])).magnitude().min()
+             for i in range(len(q))]
+    assert np.allclose(env.tilt_angle(q, q2), brute, rtol=0, atol=1e-7)
+    assert np.allclose(env.tilt_angle(q, q2), _env_tilt_oracle(q, q2), rtol=0, atol=1e-7)
+    assert np.all(env.tilt_angle(q, q2) <= env.quat_angle(q, q2) + 1e-12)
+    goals = Rotation.random(20000, random_state=5).as_quat()
+    upright = Rotation.from_euler("z", np.random.default_rng(6).uniform(-np.pi, np.pi, (20000, 1))).as_quat()
+    assert np.degrees(env.tilt_angle(goals, upright).mean()) == pytest.approx(90.0, abs=1.5)
 
 
 def test_env_relabel_mask_window_and_bounds():
@@ -3194,27 +3340,32 @@ def test_evaluate_train_protocol_errors_and_standard_errors_by_hand(tmp_path, st
 
 def test_evaluate_pro_screen_measures_of_hand_made_steps():
     """train_measures on a hand-made 3-step Pro episode: orientation errors 0.1, 0.2, 0.3 rad give
-    the mean 0.2 rad = 11.459 deg; the last step decides pos / ori / pose success and xy success;
+    the mean 0.2 rad = 11.459 deg (tilts 0, 0.05, 0.1 rad: tilt 0.05, yaw 0.15 rad); the last step
+    decides pos / ori / pose success and xy success;
     the score is the sum of the steps' rrc_score. The position task reports no orientation."""
     base = {"xy_error": 0.01, "pos_error": 0.02, "lifted": 1.0, "airborne": 0.0, "rrc_score": -2.0}
-    infos = [{**base, "ori_error": 0.1, "is_success": 1.0, "pos_success": 1.0, "ori_success": 1.0,
-              "xy_success": 1.0},
-             {**base, "ori_error": 0.2, "is_success": 1.0, "pos_success": 1.0, "ori_success": 1.0,
-              "xy_success": 1.0},
-             {**base, "ori_error": 0.3, "is_success": 0.0, "pos_success": 0.0, "ori_success": 1.0,
-              "xy_success": 1.0, "lifted": 0.0}]
+    infos = [{**base, "ori_error": 0.1, "tilt_error": 0.0, "is_success": 1.0, "pos_success": 1.0,
+              "ori_success": 1.0, "xy_success": 1.0},
+             {**base, "ori_error": 0.2, "tilt_error": 0.05, "is_success": 1.0, "pos_success": 1.0,
+              "ori_success": 1.0, "xy_success": 1.0},
+             {**base, "ori_error": 0.3, "tilt_error": 0.1, "is_success": 0.0, "pos_success": 0.0,
+              "ori_success": 1.0, "xy_success": 1.0, "lifted": 0.0}]
     m = evaluate.train_measures(infos, "pro")
     assert m["ori_error_deg"] == pytest.approx(0.2 * 180 / math.pi)
+    # tilt: mean of 0, 0.05, 0.1 rad = 0.05 rad; yaw: the rest, 0.15 rad
+    assert m["tilt_error_deg"] == pytest.approx(0.05 * 180 / math.pi)
+    assert m["yaw_error_deg"] == pytest.approx(0.15 * 180 / math.pi)
     assert (m["success"], m["pos_success"], m["ori_success"], m["xy_success"]) == (0.0, 0.0, 1.0, 1.0)
     assert (m["lifted_any"], m["lifted_last"], m["score"], m["steps"]) == (1.0, 0.0, -6.0, 3)
     position = evaluate.train_measures(infos, "position")
-    assert not {"ori_error_deg", "ori_success", "pos_success"} & set(position)
+    assert not {"ori_error_deg", "tilt_error_deg", "ori_success", "pos_success"} & set(position)
 
 
 def test_evaluate_pro_screen_orientation_of_a_cube_left_alone():
     """--protocol train --task pro with the fingers held still: the cube keeps its start pose, so the
     orientation error of each step is the angle between its goal's quaternion and the start
-    quaternion (scipy's Rotation, written out here), and the successes follow from the last goal."""
+    quaternion (scipy's Rotation, written out here), its tilt the angle between the two frames' up
+    directions, and the successes follow from the last goal."""
     for seed in (3, 4):
         ep = evaluate.run_train_episode(_evaluate_hold_fingers, "pro", seed=seed, physics="fast")
         e = env.make("pro", physics="fast")
@@ -3223,6 +3374,9 @@ def test_evaluate_pro_screen_orientation_of_a_cube_left_alone():
         goals = np.array([e.unwrapped.trajectory[k // 30][1] for k in range(90)])
         angles = [_env_angle(g[3:], q0) for g in goals]
         assert ep["ori_error_deg"] == pytest.approx(np.degrees(np.mean(angles)), abs=0.05)
+        tilts = _env_tilt_oracle(goals[:, 3:], q0)
+        assert ep["tilt_error_deg"] == pytest.approx(np.degrees(np.mean(tilts)), abs=0.05)
+        assert ep["yaw_error_deg"] == pytest.approx(np.degrees(np.mean(angles) - np.mean(tilts)), abs=0.1)
         ori_ok, pos_ok = angles[-1] <= 0.384, np.linalg.norm(goals[-1, :3] - p0) <= 0.02
         assert (ep["ori_success"], ep["pos_success"], ep["success"]) == (ori_ok, pos_ok, ori_ok and pos_ok)
 
@@ -3274,7 +3428,7 @@ def test_evaluate_goal_segments_reached_and_drops_hand_counted():
     # pos_dev 1..6 m, ori_dev 0.1..0.6 rad; segment A sums steps 0-2, B steps 3-5
     for t in range(6):
         info = {"airborne": float(airborne[t]), "rrc_score": -(t + 1.0), "rrc2020_score": -10.0 * (t + 1),
-                "pos_dev": t + 1.0, "ori_dev": 0.1 * (t + 1)}
+                "pos_dev": t + 1.0, "ori_dev": 0.1 * (t + 1), "tilt_dev": 0.05 * (t + 1)}
         seg.step(goals7[t], {"desired_goal": nxt7[t], "achieved_goal": np.r_[achieved[t], quats[t]]},
                  info, last=t == 5)
     assert seg.counts == {"segments": 2, "segments_reached": 1, "drops": 1, "segments_oriented": 1,
@@ -3287,9 +3441,12 @@ def test_evaluate_goal_segments_reached_and_drops_hand_counted():
     assert sa["pos_dev_m"] == pytest.approx(6 / 150) and sb["pos_dev_m"] == pytest.approx(15 / 150)
     assert sa["ori_dev_deg"] == pytest.approx(math.degrees(0.6 / 150))
     assert sb["ori_dev_deg"] == pytest.approx(math.degrees(1.5 / 150))
+    # tilt_dev 0.05..0.3 rad: A sums 0.3, B 0.75; the yaw part is the rest (0.3 and 0.75 rad)
+    assert sa["tilt_dev_deg"] == pytest.approx(math.degrees(0.3 / 150))
+    assert sb["yaw_dev_deg"] == pytest.approx(math.degrees((1.5 - 0.75) / 150))
     # the episode's sums (run_episode's score and Table 4 means): steps 0-5 by hand
     assert seg.totals == pytest.approx({"rrc_score": -21.0, "rrc2020_score": -210.0, "pos_dev": 21.0,
-                                        "ori_dev": 2.1})
+                                        "ori_dev": 2.1, "tilt_dev": 1.05})
 
 
 def test_evaluate_segments_by_hand(tmp_path, capsys):
@@ -3330,6 +3487,31 @@ def test_evaluate_segments_by_hand(tmp_path, capsys):
         assert evaluate.main(["--segments", *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and word in err[0] and err[0].endswith(".")
+
+
+def test_evaluate_segments_tilt_columns_by_hand(tmp_path, capsys):
+    """--segments on a Pro file with the tilt split (2 episodes x 2 segments of 1,000 simulator steps):
+    tilt 36, 72 / 36, 0 deg gives dev_tilt 36, 36 and tilt points -tilt / 360 * steps = -100, -200 /
+    -100, 0 (means -100, -100; the episode sums' mean -200; dev_angle 90 deg everywhere: orientation
+    points -250 a segment, position points -400 + 250 = -150). Paired with a file written before the
+    split, the common columns are compared and the tilt ones left out."""
+    def doc(tilts):
+        eps = [{"trajectory": [[0, [0, 0, 0.05]], [1000, [0, 0, 0.07]]], "by_segment": [
+            {"sim_steps": 1000, "goal_z": z, "score": -1.0, "reached": 0, "oriented": 0,
+             "rrc2020_score": -400, "pos_dev_m": 0.01, "ori_dev_deg": 90.0,
+             **({"tilt_dev_deg": t, "yaw_dev_deg": 90.0 - t} if t is not None else {})}
+            for z, t in zip((0.05, 0.07), ep)]} for ep in tilts]
+        return {"policy": "p", "task": "pro", "seed": 0, "physics": "official", "episodes": eps}
+    (tmp_path / "a.json").write_text(json.dumps(doc([[36, 72], [36, 0]])))
+    (tmp_path / "old.json").write_text(json.dumps(doc([[None, None], [None, None]])))
+    assert evaluate.main(["--segments", str(tmp_path / "a.json")]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    assert rows[1][-2:] == ["dev_tilt", "tilt_points"]
+    assert rows[2][-2:] == ["36.0", "-100"] and rows[3][-2:] == ["36.0", "-100"]
+    assert rows[4] == ["all", "-300", "-500", "-200"]  # pos, ori and tilt points: episode sums' means
+    assert evaluate.main(["--segments", str(tmp_path / "old.json"), str(tmp_path / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert "dev_tilt" not in out.split("B minus A")[1] and "ori_points" in out.split("B minus A")[1]
 
 
 def test_evaluate_paired_differences_by_hand(tmp_path, capsys):
@@ -3479,16 +3661,16 @@ def test_evaluate_paper_numbers_agree_across_tables():
         paper["table2"]["average"]["Sim"][0], abs=1)
 
 
-def _evaluate_write_ckpt(path, task):
+def _evaluate_write_ckpt(path, task, epoch=0):
     agent = ddpg.DDPG(41, 3 if task == "position" else 7, 9, 0.397)
-    ddpg.save_checkpoint(str(path), ddpg.build_checkpoint(agent, task=task))
+    ddpg.save_checkpoint(str(path), ddpg.build_checkpoint(agent, task=task, epoch=epoch))
 
 
-def _evaluate_fake_run(runs, name, scores, epochs=3, task="position", extra=None, config=None):
+def _evaluate_fake_run(runs, name, scores, epochs=3, task="position", extra=None, config=None, ckpt_epoch=0):
     folder = runs / name
     folder.mkdir(parents=True)
     ck = folder / "checkpoint.pt"
-    _evaluate_write_ckpt(ck, task)  # read, but not evaluated: the cache below names its sha256
+    _evaluate_write_ckpt(ck, task, ckpt_epoch)  # read, but not evaluated: the cache below names its sha256
     sha256 = hashlib.sha256(ck.read_bytes()).hexdigest()
     eps = [{"index": i, "score": s, **(extra or {})} for i, s in enumerate(scores)]
     (folder / f"eval-sim-{task}-seed0-n15-k2400.json").write_text(json.dumps({"policy_id": {"sha256": sha256},
@@ -3605,30 +3787,34 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
         _evaluate_fake_run(runs, f"{preset}-s123", [-1.0, -2.0], task="pro",
                            config={"teacher": str(teacher / "checkpoint.pt")},
                            extra={"pos_dev_m": 0.01 * (k + 1), "ori_dev_deg": 70.0 + k,
-                                  "ori_dev_rad": 1.0 + k, "rrc2020_score": -100.0 * k})
+                                  "ori_dev_rad": 1.0 + k, "rrc2020_score": -100.0 * k},
+                           ckpt_epoch=25 if preset == "pro-collect" else 0)
     out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
     header = out[1].split()
     assert header == ["ACTOR-CRITIC", "ACTOR", "COLLECT", "SCRATCH", "TEACHER"]
-    rows = {line[:40].strip(): line[40:].split() for line in out[2:7]}
+    rows = {line[:40].strip(): line[40:].split() for line in out[2:8]}
     assert rows["position dev_dis (m), paper"] == ["0.023", "0.066", "0.031", "0.134", "0.024"]
     assert rows["position dev_dis (m), ours"] == ["0.010", "0.020", "0.030", "0.040", "0.024"]
     assert rows["orientation dev_angle (deg), paper"] == ["75.8", "98.6", "84.9", "142.2", "126.2"]
     assert rows["orientation dev_angle (deg), ours"] == ["70.0", "71.0", "72.0", "73.0", "126.0"]
     assert "my-teacher" in out[-1] and not any("python train.py" in x for x in out)
-    # ACTOR-CRITIC's kept epoch 25 (its RRC evaluation, eval-e25-official.json): a sixth column
+    assert rows["of it tilt (deg), ours"] == ["-"] * 5  # files written before the tilt split
+    # ACTOR-CRITIC's kept epoch 25 (its RRC evaluation, eval-e25-official.json), COLLECT's budget (its
+    # checkpoint is epoch 25, ACTOR-CRITIC's epoch 0): a sixth column, with the tilt split
     early = runs / "pro-actor-critic-s123" / "checkpoint-e25.pt"
     _evaluate_write_ckpt(early, "pro")
     sha256 = hashlib.sha256(early.read_bytes()).hexdigest()
     eps = [{"score": -1.0, "pos_dev_m": 0.0333, "ori_dev_deg": 99.5, "ori_dev_rad": 1.7,
-            "rrc2020_score": -3.0}]
+            "rrc2020_score": -3.0, "tilt_dev_deg": 61.25}]
     (early.parent / "eval-e25-official.json").write_text(json.dumps({"policy_id": {"sha256": sha256},
                                                                      "episodes": eps}))
     out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
     assert out[1].split() == ["ACTOR-CRITIC", "ACTOR", "COLLECT", "SCRATCH", "TEACHER", "AC", "e25"]
-    rows = {line[:40].strip(): line[40:].split() for line in out[2:7]}
+    rows = {line[:40].strip(): line[40:].split() for line in out[2:8]}
     assert rows["position dev_dis (m), paper"][-1] == "-"
     assert rows["position dev_dis (m), ours"][-1] == "0.033"
     assert rows["orientation dev_angle (deg), ours"] == ["70.0", "71.0", "72.0", "73.0", "126.0", "99.5"]
+    assert rows["of it tilt (deg), ours"] == ["-"] * 5 + ["61.2"]
     raw = evaluate.table_raw(evaluate.Tables(runs, progress=False)).splitlines()
     first = next(line for line in raw if line.startswith("1 ") and "/" in line).split()
     assert first == ["1", "0.0201/1.3000", "0.0100/1.0000", "0.0698/1.7481", "0.0200/2.0000", "0.0248/1.5535",
@@ -3642,7 +3828,7 @@ def test_evaluate_table4_on_fake_runs(tmp_path):
     doc = {"policy_id": {"sha256": sha256}, "episodes": [{**eps[0], "ori_dev_deg": 88.8}]}
     (last.parent / "eval-e0-official.json").write_text(json.dumps(doc))
     out = evaluate.table4(evaluate.Tables(runs, progress=False)).splitlines()
-    rows = {line[:40].strip(): line[40:].split() for line in out[2:7]}
+    rows = {line[:40].strip(): line[40:].split() for line in out[2:8]}
     assert rows["orientation dev_angle (deg), ours"] == ["70.0", "88.8", "72.0", "73.0", "126.0", "99.5"]
 
 
@@ -3679,17 +3865,26 @@ def test_evaluate_table4_teacher_column_is_computed_once_into_a_file_beside_it(t
 
 
 def _evaluate_kt_progress(folder, pos, ori, xy, epochs=25):
-    """A Pro run's progress.csv with linear reward curves pos / ori = (first, last) and xy success."""
+    """A Pro run's progress.csv with linear reward curves pos / ori = (first, last) and xy success;
+    its orientation error (radians, as train.py logs it) is 40 - r_ori degrees."""
     with open(folder / "progress.csv", "w") as f:
-        f.write("epoch,env_steps,wall_time,success_rate,xy_success,reward_pos,reward_ori,reward_pose\n")
+        f.write("epoch,env_steps,wall_time,success_rate,xy_success,reward_pos,reward_ori,reward_pose,ori_error\n")
         for e in range(epochs):
             p, o = (np.interp(e, [0, epochs - 1], v) for v in (pos, ori))
-            f.write(f"{e},{(e + 1) * 9900},1.0,0.0,{xy},{p},{o},{p + o}\n")
+            f.write(f"{e},{(e + 1) * 9900},1.0,0.0,{xy},{p},{o},{p + o},{math.radians(40 - o)}\n")
+
+
+def _evaluate_kt_claims(out):
+    """The verdict words of --figure kt's five claims (the lines before its ACTOR-CRITIC vs COLLECT part)."""
+    claims = out.split(" Orientation, ACTOR-CRITIC vs COLLECT")[0]
+    return [line.split(maxsplit=1)[0] for line in claims.splitlines()
+            if line.startswith(("  holds", "  does", "  within"))]
 
 
 def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path, monkeypatch):
-    """--figure kt draws reward_pos / reward_ori / reward_pose and judges the paper's four claims on
-    the first / last 10 epochs: all hold on curves made to fit them; reordering two schemes makes
+    """--figure kt draws reward_pos / reward_ori / reward_pose and the orientation error in degrees,
+    and judges the paper's four claims on the first / last 10 epochs (orientation on the error in
+    degrees): all hold on curves made to fit them; reordering two schemes makes
     exactly the claims that depend on them fail; two equal curves are 'within noise'; a missing
     run gives no verdicts."""
     runs = tmp_path / "runs"
@@ -3699,20 +3894,17 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path, monkeypat
         _evaluate_fake_run(runs, f"{preset}-s123", [-1.0], task="pro")
         _evaluate_kt_progress(runs / f"{preset}-s123", pos, ori, xy)
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
-    verdicts = [line.split(maxsplit=1)[0] for line in out.splitlines() if line.startswith("  ") and
-                ("holds" in line[:16])]
-    assert verdicts == ["holds"] * 5, out
+    assert _evaluate_kt_claims(out) == ["holds"] * 5, out
+    assert "last orientation error ACTOR-CRITIC 87.5" in out  # 40 - r_ori; r_ori -55 .. -40 (mean -47.5)
     assert (tmp_path / "fig" / "figure_kt.png").stat().st_size > 10_000
     # first 10 epochs of pos: AC -40 .. -32.5 (mean -36.25); 'last pose' of SCRATCH: -229 .. -229.5
     assert "ACTOR-CRITIC -36.2" in out or "ACTOR-CRITIC -36.3" in out
     _evaluate_kt_progress(runs / "pro-actor-s123", (-30, -10), (-60, -30), 0.6)  # ACTOR now the best
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
-    lines = [line for line in out.splitlines() if "hold" in line[:16]]
-    assert [line.split(maxsplit=1)[0] for line in lines] == ["holds", "does", "does", "holds", "does"], out
+    assert _evaluate_kt_claims(out) == ["holds", "does", "does", "holds", "does"], out
     _evaluate_kt_progress(runs / "pro-collect-s123", (-150, -140), (-90, -89), 0.0)  # COLLECT = SCRATCH
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
-    lines = [line for line in out.splitlines() if line.startswith(("  holds", "  does", "  within"))]
-    assert [line.split(maxsplit=1)[0] for line in lines] == ["within", "does", "does", "within", "does"], out
+    assert _evaluate_kt_claims(out) == ["within", "does", "does", "within", "does"], out
     # hand cases: [1, 2, 3] has SD 1, so its SE against a constant is 1 / sqrt(3) = 0.577
     assert evaluate._above(np.array([1.0, 2, 3]), [np.zeros(3)]) == "holds"  # gap 2 > 2 x 0.577
     assert evaluate._above(np.array([1.0, 2, 3]), [np.full(3, 1.5)]) == "within noise"  # 0.5 < 1.15
@@ -3722,16 +3914,74 @@ def test_evaluate_kt_figure_reward_panels_and_claim_verdicts(tmp_path, monkeypat
     _evaluate_kt_progress(runs / "pro-collect-s123", (-70, -30), (-90, -50), 0.3)
     _evaluate_kt_progress(runs / "pro-actor-s123", (-60, -50), (-85, -80), 0.2)
     with open(runs / "pro-actor-critic-s123" / "progress.csv", "a") as f:
-        f.writelines(f"{e},{(e + 1) * 9900},1.0,0.0,0.0,-500,-90,-590\n" for e in range(25, 100))
+        f.writelines(f"{e},{(e + 1) * 9900},1.0,0.0,0.0,-500,-90,-590,{math.radians(130)}\n"
+                     for e in range(25, 100))
     seen = _spy_on_plot(monkeypatch)
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
     assert "of the 25 epochs all four runs have" in out
-    assert [line.split(maxsplit=1)[0] for line in out.splitlines() if "hold" in line[:16]] == ["holds"] * 5
+    assert _evaluate_kt_claims(out) == ["holds"] * 5 and len(seen["panels"]) == 4
     x, _, _ = seen["panels"][0][3]["ACTOR-CRITIC"]
     assert list(x) == list(range(100)) and "epoch" in seen["panels"][0][1]
     shutil.rmtree(runs / "pro-collect-s123")
     out = evaluate.figure(evaluate.Tables(runs, progress=False), "kt", tmp_path / "fig")
     assert "need all four runs (missing: COLLECT)" in out and "holds" not in out
+
+
+def test_evaluate_orientation_trend_is_the_least_squares_line_of_the_last_50_epochs():
+    """ori_trend fits the last 50 epochs of the test episodes' orientation error (progress.csv radians,
+    fitted in degrees): on y = 120 - 0.2 e + (-1)^e over epochs 0-59 it equals scipy's linregress on
+    epochs 10-59 (slope x 10 per 10 epochs, its standard error x 10, and the epoch (75.8 - a) / b at
+    which the line reaches the paper's 75.8 deg); a level curve is called flat and never reaches it."""
+    e = np.arange(60.0)
+    y = 120 - 0.2 * e + (-1.0) ** e
+    tr = evaluate.ori_trend({"epoch": e, "ori_error": np.radians(y)})
+    fit = scipy.stats.linregress(e[10:], y[10:])
+    assert (tr["first"], tr["last"]) == (10, 59)
+    assert tr["slope"] == pytest.approx(10 * fit.slope) and tr["se"] == pytest.approx(10 * fit.stderr)
+    assert tr["reach_epoch"] == pytest.approx((75.8 - fit.intercept) / fit.slope)
+    line = evaluate.ori_trend_line("run", {"epoch": e, "ori_error": np.radians(y)})
+    assert f"slope {10 * fit.slope:+.2f} +- {10 * fit.stderr:.2f} deg per 10 epochs" in line
+    assert "flat" not in line
+    level = {"epoch": e, "ori_error": np.radians(100 - (-1.0) ** e)}  # a slope of +0.02 per 10 epochs
+    assert evaluate.ori_trend(level)["reach_epoch"] is None
+    flat = evaluate.ori_trend_line("run", level)
+    assert "flat" in flat and "never reaches 75.8" in flat
+    assert evaluate.ori_trend({"epoch": e[:2], "ori_error": y[:2]}) is None
+
+
+def test_evaluate_kt_orientation_pairs_actor_critic_and_collect(tmp_path):
+    """--figure kt's ACTOR-CRITIC vs COLLECT part: test-episode orientation error paired by epoch over
+    the epochs both runs have (ACTOR-CRITIC 40 epochs at 100 deg, COLLECT 30 at 90: the last 10 of
+    the 30 common give COLLECT minus ACTOR-CRITIC -10.0 +- 0.0, 'does not hold'), and the 15-trajectory
+    dev_angle of the kept epochs both have a sitting file for: ACTOR-CRITIC 100, 110, 120 / COLLECT 90,
+    95, 115 deg at epoch 25 give d = -10, -15, -5 (mean -10.0, SE 5 / sqrt(3) = 2.9); tilt 60, 60, 60 /
+    70, 70, 73 give +11.0 +- 1.0 ('holds'). An epoch with one side's file only is left out."""
+    runs = tmp_path / "runs"
+    for preset, err, epochs in (("pro-actor-critic", 100, 40), ("pro-collect", 90, 30)):
+        folder = runs / f"{preset}-s123"
+        folder.mkdir(parents=True)
+        with open(folder / "progress.csv", "w") as f:
+            f.write("epoch,env_steps,reward_pose,ori_error\n")
+            f.writelines(f"{e},{e},-1,{math.radians(err)}\n" for e in range(epochs))
+    ac, co = runs / "pro-actor-critic-s123", runs / "pro-collect-s123"
+    for folder, angles, tilts in ((ac, (100, 110, 120), (60, 60, 60)), (co, (90, 95, 115), (70, 70, 73))):
+        eps = [{"ori_dev_deg": a, "tilt_dev_deg": t, "trajectory": [[0, [0, 0, 0.05 * i]]]}
+               for i, (a, t) in enumerate(zip(angles, tilts))]
+        (folder / "eval-e25-official.json").write_text(json.dumps({"physics": "official", "seed": 0,
+                                                                   "episodes": eps}))
+    (ac / "eval-e10-official.json").write_text((ac / "eval-e25-official.json").read_text())
+    cols = {k: evaluate.read_progress(f / "progress.csv") for k, f in (("ACTOR-CRITIC", ac), ("COLLECT", co))}
+    for c in cols.values():
+        c["ori_error_deg"] = np.degrees(c["ori_error"])
+    lines = evaluate.kt_orientation(evaluate.Tables(runs, progress=False), cols)
+    last = next(x for x in lines if "last 10 of the 30 common epochs" in x)
+    assert last.split()[:3] == ["does", "not", "hold"] and "-10.0 +- 0.0 deg" in last
+    rrc = [x for x in lines if "15 RRC trajectories" in x]
+    assert len(rrc) == 2 and all("at epoch 25" in x for x in rrc)
+    assert "ori_dev_deg COLLECT minus ACTOR-CRITIC -10.0 +- 2.9 deg" in rrc[0] and rrc[0].split()[0] == "does"
+    assert "tilt_dev_deg COLLECT minus ACTOR-CRITIC +11.0 +- 1.0 deg" in rrc[1]
+    assert rrc[1].split()[0] == "holds"
+    assert any(x.strip().startswith("ACTOR-CRITIC: orientation error over epochs 0-39") for x in lines)
 
 
 def test_evaluate_missing_kt_runs_copy_the_teacher_and_budget_of_an_existing_one(tmp_path):

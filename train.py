@@ -284,7 +284,8 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
     episodes: obs [n, T+1, obs], ag [n, T+1, G], g [n, T, G] (the goal each action was chosen for),
     actions [n, T, act]. stats per episode: last-step is_success / pos_success / ori_success
     / xy_success (xy error <= xy_threshold, what r_xy of Eq. 3 rewards), mean pos_error / xy_error /
-    ori_error over the steps, score = sum of info['rrc_score'] (else of env rewards), lifted_any /
+    ori_error / tilt_error (pro: its part no turn about the vertical removes) over the steps,
+    score = sum of info['rrc_score'] (else of env rewards), lifted_any /
     lifted_last, airborne_any / airborne_last: info['lifted'], info['airborne'] (cube env) at any step
     / at the last step, reward_pos / reward_ori /
     reward_pose: the episode's sum of info['r_pos'] (r_xy + r_z), of info['r_ori'] (pro), of both.
@@ -337,7 +338,7 @@ def rollout(env, agent, n, T, explore, noise, rng, clock, teacher=None, teacher_
 
 SUCCESS_KEYS = ("is_success", "pos_success", "ori_success", "xy_success")  # info flags at the last step
 
-ERROR_KEYS = ("pos_error", "xy_error", "ori_error")  # info errors, averaged over an episode's steps
+ERROR_KEYS = ("pos_error", "xy_error", "ori_error", "tilt_error")  # info errors, averaged over the steps
 
 LIFT_FLAGS = ("lifted", "airborne")  # info flags of the cube off the floor (env.CubeTrajectoryEnv.step)
 
@@ -835,7 +836,8 @@ PROGRESS = ("success_rate", "test_score", "explore_success", "actor_loss", "crit
             "xy_success", "xy_error", "pos_error", *LIFT_KEYS, "reward_pos",
             *(f"time_{k}" for k in TIME_PARTS[2:]), "buffer_mb", *FLOW_COUNTS)
 
-PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error", "reward_ori", "reward_pose")
+PROGRESS_PRO = ("pos_success", "ori_success", "success", "ori_error", "tilt_error", "reward_ori",
+                "reward_pose")
 
 
 def progress_fields(metrics, cfg):
