@@ -926,13 +926,18 @@ def _gap(a, b):
     return float(np.nanmean(d)), float(np.nanstd(d, ddof=1) / np.sqrt(np.sum(np.isfinite(d))))
 
 
+def _verdict(d, se):
+    """'holds' if the gap d exceeds KT_SE standard errors, 'does not hold' if -d does, else 'within noise'."""
+    return "holds" if d > KT_SE * se else "does not hold" if -d > KT_SE * se else "within noise"
+
+
 def _above(a, others):
     """'holds' if a is above every one of others by more than KT_SE standard errors, 'does not hold'
     if one of them is above a by that much, else 'within noise'."""
-    gaps = [_gap(a, b) for b in others]
-    if all(d > KT_SE * se for d, se in gaps):
+    verdicts = [_verdict(*_gap(a, b)) for b in others]
+    if all(v == "holds" for v in verdicts):
         return "holds"
-    return "does not hold" if any(-d > KT_SE * se for d, se in gaps) else "within noise"
+    return "does not hold" if "does not hold" in verdicts else "within noise"
 
 
 def kt_verdicts(cols):
@@ -985,11 +990,6 @@ def kt_verdicts(cols):
                   f"last pose reward {means({k: pose[k] for k in ('ACTOR', 'ACTOR-CRITIC', 'COLLECT')})}")]
 
 
-def _verdict(d, se):
-    """'holds' if the gap d exceeds KT_SE standard errors, 'does not hold' if -d does, else 'within noise'."""
-    return "holds" if d > KT_SE * se else "does not hold" if -d > KT_SE * se else "within noise"
-
-
 def kt_orientation(t: Tables, cols):
     """ACTOR-CRITIC against COLLECT on orientation, beyond the four runs' common epochs: the test
     episodes' orientation error (deg) over the epochs both have (first / last KT_WINDOW, COLLECT
@@ -1017,7 +1017,7 @@ def kt_orientation(t: Tables, cols):
                 for k in ("ACTOR-CRITIC", "COLLECT"))
         _same_episodes("ACTOR-CRITIC", a, "COLLECT", b)
         for key in ("ori_dev_deg", "tilt_dev_deg"):
-            if all(key in e for e in a["episodes"] + b["episodes"]):
+            if _all_have(a["episodes"] + b["episodes"], key):
                 d, se = _gap([e[key] for e in b["episodes"]], [e[key] for e in a["episodes"]])
                 lines.append(f"  {_verdict(d, se):13s} 15 RRC trajectories at epoch {epoch}: {key} COLLECT "
                              f"minus ACTOR-CRITIC {d:+.1f} +- {se:.1f} deg")
